@@ -1,0 +1,160 @@
+"""Every default of panrecon_jax, grouped by stage. Experiment configs import and patch it.
+
+Run:  python experiments/reconstruct.py --config configs/base.py
+(base.py is the synthetic room at the CPU defaults; `synthetic_room.py` names it.)
+Values marked "ours" are where the paper is silent (DESIGN section 4).
+"""
+
+import ml_collections
+
+ROOM_CLASSES = (
+    # name | prompt words | thing/stuff  (colour: NYU40 order unless given)
+    "wall|wall|stuff|174,199,232",
+    "floor|floor|stuff|152,223,138",
+    "ceiling|ceiling|stuff|78,71,183",
+    "chair|chair|thing|188,189,34",
+    "table|table|thing|255,152,150",
+    "sofa|sofa. couch|thing|140,86,75",
+    "cabinet|cabinet|thing|31,119,180",
+    "bed|bed|thing|255,187,120",
+    "lamp|lamp|thing|219,219,141",
+    "plant|plant|thing|44,160,44",
+    "box|box|thing|172,114,82",
+)
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.name = "synthetic_room"
+    c.seed = 0
+    c.workdir = ""  # default: runs/<name>
+
+    # ---------------- data ----------------
+    c.data = d = ml_collections.ConfigDict()
+    d.source = "synthetic_room"  # synthetic_room | synthetic_street | scannet | kitti360 | sevenscenes | replica
+    d.path = ""  # dataset folder for real sources
+    d.scene = ""  # e.g. scene0087_02 for ScanNet, 2013_05_28_drive_0000_sync for KITTI-360
+    d.frame_stride = 1
+    d.max_frames = 0  # 0 = all frames
+    d.depth_scale = 1000.0  # raw depth units per metre for PNG depth (ScanNet, 7-Scenes)
+    d.depth_max = 0.0  # metres; depth beyond is dropped (0 = keep all)
+    d.test_every = 8  # every k-th frame is held out for evaluation (0 = none)
+    d.classes = ROOM_CLASSES  # the prompt list / class registry, in id order 1..C
+    d.synthetic = s = ml_collections.ConfigDict()
+    s.num_frames = 100
+    s.height = 240
+    s.width = 320
+    s.fov_deg = 70.0
+    s.street_length_m = 100.0
+    s.street_depth = "dense"  # dense | lidar (sparse, like projected Velodyne)
+    s.mesh_subdivisions = 2
+
+    # ---------------- perception ----------------
+    c.perception = p = ml_collections.ConfigDict()
+    p.masks = ml_collections.ConfigDict()
+    p.masks.backend = "simulated"  # simulated | precomputed | onnx
+    p.features = ml_collections.ConfigDict()
+    p.features.backend = "simulated"  # simulated | precomputed | onnx | none
+    p.features.pca_dim = 64
+    p.features.pca_samples = 200_000  # feature vectors sampled across frames to fit the PCA
+    p.simulated = ml_collections.ConfigDict()
+    p.simulated.preset = "realistic"  # easy | realistic | hard
+    p.precomputed = ml_collections.ConfigDict()
+    p.precomputed.path = ""
+    p.onnx = ml_collections.ConfigDict()
+    p.onnx.groundingdino = ""
+    p.onnx.vocab = ""
+    p.onnx.sam_encoder = ""
+    p.onnx.sam_decoder = ""
+    p.onnx.dinov2 = ""
+    p.onnx.box_threshold = 0.35
+    p.onnx.text_threshold = 0.25
+    p.onnx.nms_iou = 0.5
+    p.onnx.max_box_area = 0.9  # boxes covering more of the image are dropped (ours)
+
+    # ---------------- field ----------------
+    c.field = f = ml_collections.ConfigDict()
+    f.geometry = ml_collections.ConfigDict(dict(levels=16, features=2, log2_table=19,
+                                                base_res=16, max_res=2048))
+    f.color = ml_collections.ConfigDict(dict(levels=16, features=2, log2_table=19,
+                                             base_res=16, max_res=2048))
+    f.semantic = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=19,
+                                                base_res=16, max_res=1024))
+    f.instance = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=19,
+                                                base_res=16, max_res=1024))
+    f.sdf_hidden = 128
+    f.sdf_layers = 1
+    f.geo_feature_dim = 15  # extra SDF-head outputs fed to the semantic head
+    f.softplus_beta = 100.0
+    f.color_hidden = 128
+    f.color_layers = 3
+    f.dir_degree = 4  # spherical-harmonics degree of the view-direction encoding
+    f.semantic_hidden = 128
+    f.semantic_layers = 1
+    f.instance_hidden = 128
+    f.instance_layers = 1
+    f.feature_dim = 64  # distilled DINO feature (PCA dimension)
+    f.max_instances = 64  # instance slots incl. slot 0 = none
+    f.init_s0 = 0.4  # xi = exp(10 s0)
+    f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours
+    f.sampling = ml_collections.ConfigDict()
+    f.sampling.n_band = 10  # samples in [d - band, d + band]
+    f.sampling.band_m = 0.1
+    f.sampling.n_uniform = 15
+    f.sampling.n_importance = 10
+    f.sampling.near_m = 0.05
+    f.sampling.far_m = 0.0  # 0 = the scene box along the ray
+    f.sdf_tau_m = 0.15
+    f.sdf_beta = 5.0  # exp(-beta s) term of the free-space SDF loss
+
+    # ---------------- train ----------------
+    c.train = t = ml_collections.ConfigDict()
+    t.stage1_steps = 1500
+    t.stage2_steps = 1500
+    t.steps = -1  # if >= 0, overrides the step count of every stage (quick runs)
+    t.batch_rays = 1024
+    t.lr_grid = 1e-2
+    t.lr_decoder = 2e-4 * 10  # ours: PR++ hard-codes 2e-4 for 20k+ steps; short CPU runs need more
+    t.lr_xi = 1e-3
+    t.lr_decay_final = 0.1  # exponential decay to this fraction at the last step
+    t.weights = ml_collections.ConfigDict(dict(depth=2.5, sdf_near=30.0, sdf_far=10.0,
+                                               eikonal=1.0, color=30.0, semantic=80.0,
+                                               instance=80.0, feature=80.0))
+    t.stage2_init = "stage1"  # stage1 | scratch
+    t.log_every = 50
+    t.ckpt_every = 500
+    t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)
+
+    # ---------------- geometry ----------------
+    c.geometry = g = ml_collections.ConfigDict()
+    g.mesh_resolution = 256  # marching-cubes grid along the longest axis
+    g.chunk = 65536  # points per SDF query chunk (fixed, no recompiles)
+    g.min_fragment_frac = 0.01  # drop connected pieces with fewer faces than this share
+
+    # ---------------- association ----------------
+    c.association = a = ml_collections.ConfigDict()
+    a.method = "graph"  # graph | tracking
+    a.fh_k = 0.01  # Felzenszwalb threshold (ScanNet segmentator)
+    a.fh_min_size = 20
+    a.visibility_tol_m = 0.05  # ours
+    a.overlap_threshold = 0.5  # U above which a node votes for the centre (ours)
+    a.match_iou = 0.25  # 2D/3D IoU needed to associate (ours)
+    a.min_instance_nodes = 1
+
+    # ---------------- eval ----------------
+    c.eval = e = ml_collections.ConfigDict()
+    e.protocol = "panoptic_lifting"  # panoptic_lifting | authors
+    e.mesh_samples = 200_000
+    e.fscore_threshold_m = 0.05
+
+    # ---------------- export ----------------
+    c.export = x = ml_collections.ConfigDict()
+    x.render_scale = 1.0
+    x.path_frames = 24  # novel views along a smooth path
+    x.glb = True
+
+    # ---------------- pipeline ----------------
+    c.pipeline = pl = ml_collections.ConfigDict()
+    pl.stop_after = ""  # perception | stage1 | association | stage2 | export | eval
+    pl.rerun = ""  # comma-separated stages to recompute even when complete
+    return c

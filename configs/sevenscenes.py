@@ -1,0 +1,23 @@
+"""7-Scenes / 3DMatch layout; defaults to the real redkitchen-50 frames in ../shared/data.
+
+Run:  python experiments/reconstruct.py --config configs/sevenscenes.py --config.pipeline.stop_after=stage1
+No labels exist for this data: use it for geometry and speed (stage 1).
+"""
+
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import base  # noqa: E402
+
+
+def get_config(path: str = "../shared/data/redkitchen-50"):
+    c = base.get_config()
+    c.name = "sevenscenes_" + pathlib.Path(path).name
+    c.data.source = "sevenscenes"
+    c.data.path = path
+    c.data.test_every = 5
+    c.data.depth_max = 6.0
+    c.perception.masks.backend = "precomputed"
+    c.perception.features.backend = "none"
+    return c

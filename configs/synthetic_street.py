@@ -1,0 +1,35 @@
+"""The synthetic street (KITTI-360-like): ~100 m drive, road/sidewalk/building/vegetation stuff.
+
+Run:  python experiments/reconstruct.py --config configs/synthetic_street.py
+      (add --config.data.synthetic.street_depth=lidar for sparse LiDAR-like depth)
+"""
+
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import base  # noqa: E402
+
+STREET_CLASSES = (
+    "road|road|stuff|128,64,128",
+    "sidewalk|sidewalk|stuff|244,35,232",
+    "building|building|stuff|70,70,70",
+    "vegetation|vegetation. tree|stuff|107,142,35",
+    "car|car|thing|0,0,142",
+    "pole|pole|thing|153,153,153",
+    "person|person. pedestrian|thing|220,20,60",
+    "bicycle|bicycle. bike|thing|119,11,32",
+)
+
+
+def get_config():
+    c = base.get_config()
+    c.name = "synthetic_street"
+    c.data.source = "synthetic_street"
+    c.data.classes = STREET_CLASSES
+    c.data.synthetic.num_frames = 100
+    c.data.synthetic.fov_deg = 80.0
+    c.field.sampling.band_m = 0.3
+    c.field.sdf_tau_m = 0.5
+    c.association.visibility_tol_m = 0.3
+    return c

@@ -1,0 +1,1 @@
+"""association stage of panrecon_jax (see DESIGN.md section 2)."""

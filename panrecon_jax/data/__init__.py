@@ -1,0 +1,1 @@
+"""data stage of panrecon_jax (see DESIGN.md section 2)."""

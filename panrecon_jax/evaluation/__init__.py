@@ -1,0 +1,1 @@
+"""evaluation stage of panrecon_jax (see DESIGN.md section 2)."""

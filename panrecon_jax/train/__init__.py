@@ -1,0 +1,1 @@
+"""train stage of panrecon_jax (see DESIGN.md section 2)."""

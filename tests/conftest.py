@@ -1,0 +1,22 @@
+"""Test set-up: CPU only, loud rank promotion, derandomised hypothesis in CI."""
+
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+settings.register_profile("ci", deadline=None, derandomize=True, max_examples=25,
+                          print_blob=True)
+settings.register_profile("dev", deadline=None, max_examples=25)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+REDKITCHEN = SHARED / "data" / "redkitchen-50"
+sys.path.insert(0, str(REPO))
