@@ -1,0 +1,42 @@
+"""mCov / mWCov on hand-computed cases."""
+
+import numpy as np
+import pytest
+
+from panrecon_jax.evaluation.instance import coverage
+
+
+def test_coverage_hand_computed_with_and_without_valid_mask():
+    gt = np.array([1, 1, 1, 1, 2, 2, 0, 0])
+    pred = np.array([5, 5, 5, 6, 6, 6, 6, 0])
+    out = coverage(pred, gt)
+    # GT1: best #5, IoU 3/4. GT2: #6 has 4 px (one on GT 0), IoU 2/4.
+    assert out["mcov"] == pytest.approx((0.75 + 0.5) / 2)
+    assert out["mwcov"] == pytest.approx((4 * 0.75 + 2 * 0.5) / 6)
+    valid = coverage(pred, gt, gt_valid=gt > 0)
+    # outside gt_valid counts for neither side: #6 has 3 px, IoU 2/3
+    assert valid["mcov"] == pytest.approx((0.75 + 2 / 3) / 2)
+
+
+def test_largest_intersection_not_largest_iou_is_chosen():
+    gt = np.array([1] * 10 + [0] * 10)
+    pred = np.array([3] * 6 + [4] * 4 + [3] * 10)
+    # #3 intersects 6 (IoU 6/20), #4 intersects 4 (IoU 4/10): coverage takes #3
+    assert coverage(pred, gt)["mcov"] == pytest.approx(0.3)
+
+
+def test_2d_stack_equals_flattened_vertices():
+    rng = np.random.default_rng(2)
+    gt = rng.integers(0, 5, size=(3, 7, 8))
+    pred = rng.integers(0, 6, size=(3, 7, 8))
+    a, b = coverage(pred, gt), coverage(pred.ravel(), gt.ravel())
+    assert a["mcov"] == b["mcov"] and a["mwcov"] == b["mwcov"] and a["num_gt"] == 4
+    assert 0 <= a["mcov"] <= 1
+
+
+def test_no_prediction_covers_nothing_and_no_gt_is_nan():
+    gt = np.array([1, 1, 2])
+    assert coverage(np.zeros(3, int), gt)["mcov"] == 0.0
+    assert np.isnan(coverage(gt, np.zeros(3, int))["mcov"])
+    with pytest.raises(ValueError, match="same shape"):
+        coverage(gt, gt[:2])
