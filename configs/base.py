@@ -40,6 +40,9 @@ def get_config() -> ml_collections.ConfigDict:
     d.depth_max = 0.0  # metres; depth beyond is dropped (0 = keep all)
     d.test_every = 8  # every k-th frame is held out for evaluation (0 = none)
     d.classes = ROOM_CLASSES  # the prompt list / class registry, in id order 1..C
+    # Replica label ids -> names (index = raw id, 0 = void), mapped onto d.classes by name (ours)
+    d.label_names = ()
+    d.raw_labels = False  # no label_names: keep raw label ids as class ids 1..C, else skip (ours)
     d.synthetic = s = ml_collections.ConfigDict()
     s.num_frames = 100
     s.height = 240

@@ -16,6 +16,7 @@ from typing import Mapping, Sequence
 import cv2
 import numpy as np
 
+from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import LazyFrames
 from panrecon_jax.workdir import read_image
 
@@ -92,6 +93,16 @@ def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, 
     K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
     K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
     return K
+
+
+def ids_by_name(classes: ClassRegistry, names: Sequence[str]) -> np.ndarray:
+    """int [len(names)]: our class id of each dataset class name (exact class name or prompt
+    word, case-insensitive; no substring guesses), 0 where none matches."""
+    words = {}
+    for i, c in enumerate(classes.classes):
+        for w in (c.name, *c.prompts):
+            words.setdefault(w.strip().lower(), i + 1)
+    return np.array([words.get(str(n).strip().lower(), 0) for n in names], dtype=np.int64)
 
 
 def image_hw(path: Path) -> tuple[int, int]:

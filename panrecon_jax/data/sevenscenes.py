@@ -42,7 +42,8 @@ def _color_path(folder: Path, i: int) -> Path | None:
 
 
 def _missing(kind: str, names: list[str]) -> str:
-    return f"{len(names)} frames lack a {kind} file: {names[:10]}" + (" ..." if len(names) > 10 else "")
+    more = " ..." if len(names) > 10 else ""
+    return f"{len(names)} frames lack a {kind} file: {names[:10]}{more}"
 
 
 def _read_label_mesh(path: Path, table: np.ndarray, thing: np.ndarray):
@@ -91,7 +92,8 @@ def load_sevenscenes(folder: str | Path, *, classes: ClassRegistry | None = None
     hw = readers.image_hw(depth_files[ids[0]])
     rgb = LazyFrames(color, readers.ColorReader(*hw), (*hw, 3), np.uint8)
     depth = LazyFrames([depth_files[i] for i in ids],
-                       readers.DepthPNGReader(depth_scale, depth_max, INVALID_DEPTH), hw, np.float32)
+                       readers.DepthPNGReader(depth_scale, depth_max, INVALID_DEPTH), hw,
+                       np.float32)
 
     semantic = instance = gt_mesh = None
     sem_paths = [folder / f"{n}.semantic.png" for n in names]

@@ -1,0 +1,88 @@
+"""Replica sequences as rendered by Semantic-NeRF (Zhi et al. 2021), with 2D labels.
+
+Folder layout (frame i = 0 .. N-1):
+  traj_w_c.txt                          one 4x4 camera-to-world per line (16 numbers); these
+                                        renders already use OpenCV camera axes (x right, y down,
+                                        z forward), so poses are taken as they are
+  rgb/rgb_{i}.png, depth/depth_{i}.png  RGB and uint16 depth (`depth_scale` units per metre)
+  semantic_class/semantic_class_{i}.png, semantic_instance/semantic_instance_{i}.png   optional
+Intrinsics follow from the renders' 90 degree horizontal field of view:
+fx = fy = W / (2 tan 45 deg), cx = (W - 1) / 2, cy = (H - 1) / 2.
+The semantic_class ids index a list of class names (`label_names`, id 0 = void) which is
+mapped onto our classes by name; with no names, `raw_labels` keeps the ids as our ids.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from panrecon_jax.data import readers
+from panrecon_jax.data.classes import ClassRegistry
+from panrecon_jax.data.scene import LazyFrames, Scene
+
+HFOV_DEG = 90.0
+
+
+def replica_intrinsics(height: int, width: int) -> np.ndarray:
+    """K [3, 3] of Semantic-NeRF's Replica renders (90 degree horizontal field of view)."""
+    f = width / (2.0 * np.tan(np.deg2rad(HFOV_DEG) / 2))
+    return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float64)
+
+
+def _label_table(classes: ClassRegistry, label_names: Sequence[str], raw_labels: bool,
+                 folder: Path) -> np.ndarray | None:
+    if label_names:
+        return readers.ids_by_name(classes, label_names)
+    if raw_labels:
+        return np.arange(classes.num_classes + 1)
+    warnings.warn(f"{folder}: semantic_class/ found but config.data.label_names is empty and "
+                  f"config.data.raw_labels is False; labels are skipped", stacklevel=3)
+    return None
+
+
+def load_replica(path: str | Path, scene: str = "", *, classes: ClassRegistry | None = None,
+                 label_names: Sequence[str] = (), raw_labels: bool = False,
+                 frame_stride: int = 1, max_frames: int = 0, depth_scale: float = 1000.0,
+                 depth_max: float = 0.0) -> Scene:
+    """Semantic-NeRF Replica sequence `path/scene` (or `path` if scene is '') as a lazy Scene."""
+    folder = Path(path) / scene if scene else Path(path)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: Replica sequence folder not found")
+    poses = readers.read_rows(folder / "traj_w_c.txt", 16,
+                              what="trajectory (one 4x4 camera-to-world per line)")
+    rgb_files = readers.numbered_files(folder / "rgb", r"rgb_(\d+)\.png")
+    depth_files = readers.numbered_files(folder / "depth", r"depth_(\d+)\.png")
+    expected = list(range(len(poses)))
+    for kind, got in (("rgb", rgb_files), ("depth", depth_files)):
+        if list(got) != expected:
+            raise ValueError(f"{folder}: traj_w_c.txt has {len(poses)} poses, so {kind}/ must "
+                             f"hold {kind}_0 .. {kind}_{len(poses) - 1}.png; found {len(got)} "
+                             f"files (first ids {list(got)[:5]})")
+    ids = np.arange(len(poses))[readers.frame_indices(len(poses), stride=frame_stride,
+                                                      max_frames=max_frames)]
+    hw = readers.image_hw(depth_files[ids[0]])
+    rgb = LazyFrames([rgb_files[i] for i in ids], readers.ColorReader(*hw), (*hw, 3), np.uint8)
+    depth = LazyFrames([depth_files[i] for i in ids],
+                       readers.DepthPNGReader(depth_scale, depth_max), hw, np.float32)
+
+    semantic = instance = None
+    if (folder / "semantic_class").is_dir() and classes is not None:
+        table = _label_table(classes, label_names, raw_labels, folder)
+        if table is not None:
+            sem_paths = [folder / "semantic_class" / f"semantic_class_{i}.png" for i in ids]
+            inst_paths = [folder / "semantic_instance" / f"semantic_instance_{i}.png" for i in ids]
+            lacking = [str(p.relative_to(folder)) for p in sem_paths + inst_paths
+                       if not p.is_file()]
+            if lacking:
+                raise FileNotFoundError(f"{folder}: {len(lacking)} label files missing for the "
+                                        f"selected frames: {lacking[:10]}")
+            semantic, instance = readers.label_stacks(sem_paths, inst_paths, table,
+                                                      classes.thing_mask(), hw)
+    return Scene(rgb=rgb, depth=depth, K=replica_intrinsics(*hw),
+                 c2w=poses[ids].reshape(-1, 4, 4), names=[str(i) for i in ids], classes=classes,
+                 semantic=semantic, instance=instance, name=scene or folder.name,
+                 outdoor=False, source=str(folder))
