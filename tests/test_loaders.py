@@ -383,6 +383,21 @@ def test_load_scene_dispatches_and_rejects_unknown_sources(tmp_path):
     assert set(SOURCES) >= {"scannet", "kitti360", "sevenscenes", "replica"}
 
 
+def test_synthetic_scene_round_trips_through_the_sevenscenes_writer(tmp_path):
+    pytest.importorskip("panrecon_jax.data.synthetic")
+    config = load_config("configs/smoke.py", {"data.synthetic.num_frames": 4})
+    scene = load_scene(config)
+    save_sevenscenes(scene, tmp_path)
+    back = load_sevenscenes(tmp_path)
+    assert back.num_frames == scene.num_frames and back.classes == scene.classes
+    np.testing.assert_array_equal(back.rgb[:], np.asarray(scene.rgb[:]))
+    np.testing.assert_allclose(back.depth[:], np.asarray(scene.depth[:]), atol=5e-4)
+    np.testing.assert_allclose(back.c2w, scene.c2w, atol=1e-12)
+    if scene.has_labels:
+        np.testing.assert_array_equal(back.semantic[:], np.asarray(scene.semantic[:]))
+        np.testing.assert_array_equal(back.instance[:], np.asarray(scene.instance[:]))
+
+
 # ---- real data: redkitchen-50 ---------------------------------------------------------------
 needs_redkitchen = pytest.mark.skipif(not REDKITCHEN.is_dir(), reason="redkitchen-50 absent")
 
