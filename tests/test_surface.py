@@ -1,0 +1,84 @@
+"""Sphere tracing + optimistix bisection against closed-form ray intersections."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from panrecon_jax.geometry.surface import trace_surface
+
+RADIUS = 0.5
+
+
+def sphere(x):
+    return jnp.linalg.norm(x, axis=-1) - RADIUS
+
+
+def _rays(rng, n):
+    """Rays from a shell at distance 2..3 with impact parameter away from the tangent."""
+    o = rng.normal(size=(n, 3))
+    o *= rng.uniform(2, 3, size=(n, 1)) / np.linalg.norm(o, axis=1, keepdims=True)
+    target = rng.normal(size=(n, 3))
+    target *= rng.uniform(0, 1.0, size=(n, 1)) / np.linalg.norm(target, axis=1, keepdims=True)
+    d = target - o
+    d *= rng.uniform(0.5, 2.0, size=(n, 1)) / np.linalg.norm(d, axis=1, keepdims=True)
+    return o, d
+
+
+def _closed_form(o, d, r):
+    a = np.sum(d * d, 1)
+    b = np.sum(o * d, 1)
+    disc = b * b - a * (np.sum(o * o, 1) - r * r)
+    return (-b - np.sqrt(np.maximum(disc, 0))) / a, disc / a
+
+
+def test_sphere_hits_match_the_closed_form():
+    o, d = _rays(np.random.default_rng(0), 256)
+    t_ref, disc = _closed_form(o, d, RADIUS)
+    # distance of the ray's line from the centre; skip near-tangent rays
+    closest = np.sqrt(np.maximum(np.sum(o * o, 1) - np.sum(o * d, 1) ** 2 / np.sum(d * d, 1), 0))
+    clear = np.abs(closest - RADIUS) > 0.05
+    out = jax.jit(lambda o, d: trace_surface(sphere, o, d, near=0.0, far=10.0))(o, d)
+    hit_ref = disc > 0
+    assert hit_ref[clear].any() and (~hit_ref[clear]).any()
+    np.testing.assert_array_equal(np.asarray(out.hit)[clear], hit_ref[clear])
+    both = clear & hit_ref
+    np.testing.assert_allclose(np.asarray(out.t)[both], t_ref[both], atol=1e-4)
+    r = np.linalg.norm(np.asarray(out.points)[both], axis=1)
+    np.testing.assert_allclose(r, RADIUS, atol=1e-4)
+    assert np.all(np.asarray(out.t)[~np.asarray(out.hit)] == 10.0)
+
+
+def test_plane_depth_along_z_one_directions_is_z_depth():
+    plane_z = 1.3
+    uv = np.random.default_rng(1).uniform(-0.8, 0.8, size=(64, 2))
+    dirs = np.concatenate([uv, np.ones((64, 1))], 1)
+    origins = np.tile([[0.1, -0.2, -0.5]], (64, 1))
+    out = trace_surface(lambda x: x[:, 2] - plane_z, origins, dirs, near=0.05, far=4.0,
+                        n_steps=16)
+    assert np.asarray(out.hit).all()
+    np.testing.assert_allclose(np.asarray(out.t), plane_z + 0.5, atol=1e-4)
+
+
+def test_rays_starting_inside_find_the_exit_and_near_limits_the_search():
+    o = np.zeros((3, 3))
+    d = np.array([[1.0, 0, 0], [0, 0, 2.0], [0, -1.0, 0]])
+    out = trace_surface(sphere, o, d, near=0.0, far=3.0)
+    np.testing.assert_allclose(np.asarray(out.t), [0.5, 0.25, 0.5], atol=1e-4)
+    # far before the surface: no hit
+    short = trace_surface(sphere, o, d, near=0.0, far=np.array([0.4, 0.2, 0.6]))
+    np.testing.assert_array_equal(np.asarray(short.hit), [False, False, True])
+
+
+def test_jitted_trace_compiles_once_for_new_ray_values():
+    traces = []
+
+    def sdf(x):
+        traces.append(1)
+        return sphere(x)
+
+    f = jax.jit(lambda o, d: trace_surface(sdf, o, d, near=0.0, far=5.0))
+    rng = np.random.default_rng(2)
+    f(*_rays(rng, 32))
+    n = len(traces)
+    f(*_rays(rng, 32))
+    assert n > 0 and len(traces) == n
