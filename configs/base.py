@@ -149,6 +149,8 @@ def get_config() -> ml_collections.ConfigDict:
     e.protocol = "panoptic_lifting"  # panoptic_lifting | authors
     e.mesh_samples = 200_000
     e.fscore_threshold_m = 0.05
+    g.block = 8  # cells per coarse block edge of the coarse-to-fine grid (ours)
+    g.coarse_margin = 1.5  # refine blocks with |sdf| within this many block diagonals (ours)
 
     # ---------------- export ----------------
     c.export = x = ml_collections.ConfigDict()
@@ -161,3 +163,5 @@ def get_config() -> ml_collections.ConfigDict:
     pl.stop_after = ""  # perception | stage1 | association | stage2 | export | eval
     pl.rerun = ""  # comma-separated stages to recompute even when complete
     return c
+    e.cull_margin_m = 0.05  # mesh points up to this far behind observed depth count as seen (ours)
+    e.mesh_label_max_dist_m = 0.0  # GT vertices farther from the prediction: misses; 0 = off (ours)
