@@ -133,6 +133,8 @@ def get_config() -> ml_collections.ConfigDict:
     g.mesh_resolution = 256  # marching-cubes grid along the longest axis
     g.chunk = 65536  # points per SDF query chunk (fixed, no recompiles)
     g.min_fragment_frac = 0.01  # drop connected pieces with fewer faces than this share
+    g.block = 8  # cells per coarse block edge of the coarse-to-fine grid (ours)
+    g.coarse_margin = 1.5  # refine blocks with |sdf| within this many block diagonals (ours)
 
     # ---------------- association ----------------
     c.association = a = ml_collections.ConfigDict()
@@ -149,8 +151,8 @@ def get_config() -> ml_collections.ConfigDict:
     e.protocol = "panoptic_lifting"  # panoptic_lifting | authors
     e.mesh_samples = 200_000
     e.fscore_threshold_m = 0.05
-    g.block = 8  # cells per coarse block edge of the coarse-to-fine grid (ours)
-    g.coarse_margin = 1.5  # refine blocks with |sdf| within this many block diagonals (ours)
+    e.cull_margin_m = 0.05  # mesh points up to this far behind observed depth count as seen (ours)
+    e.mesh_label_max_dist_m = 0.0  # GT vertices farther from the prediction: misses; 0 = off (ours)
 
     # ---------------- export ----------------
     c.export = x = ml_collections.ConfigDict()
@@ -163,5 +165,3 @@ def get_config() -> ml_collections.ConfigDict:
     pl.stop_after = ""  # perception | stage1 | association | stage2 | export | eval
     pl.rerun = ""  # comma-separated stages to recompute even when complete
     return c
-    e.cull_margin_m = 0.05  # mesh points up to this far behind observed depth count as seen (ours)
-    e.mesh_label_max_dist_m = 0.0  # GT vertices farther from the prediction: misses; 0 = off (ours)
