@@ -1,0 +1,230 @@
+"""Renders rgb, z-depth, semantic and instance frames of a `PartSet` by analytic ray casting.
+
+Per frame: rays through the pixel centres (`camera.camera_dirs`, z = 1 so t is z-depth), one
+origin; each part is intersected only with the rays inside its projected bounding rectangle
+(a loop over parts, vectorised over pixels), nearest hit wins. Shading is Lambert from two
+fixed directional lights plus ambient (view independent, so colours agree across frames);
+albedo is a procedural texture of the hit point in the part's local frame.
+Images: rgb uint8 [H, W, 3]; depth float32 [H, W] metres (0 = no hit or beyond `max_depth`);
+semantic, instance uint16 [H, W] (0 = void / none).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from panrecon_jax.data import camera
+from panrecon_jax.data import primitives as prim
+
+NEAR_M = 0.02  # parts wholly nearer than this plane (camera z) are skipped
+LIGHTS = ((np.array([0.35, 0.55, 1.0]), 0.55), (np.array([-0.7, -0.35, 0.45]), 0.3))
+AMBIENT = 0.3
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One rendered view (shapes in the module docstring)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    semantic: np.ndarray
+    instance: np.ndarray
+
+
+def intrinsics_from_fov(height: int, width: int, fov_deg: float) -> np.ndarray:
+    """K float64 [3, 3] with horizontal field of view `fov_deg`, square pixels, centred."""
+    if not 1.0 < fov_deg < 179.0:
+        raise ValueError(f"data.synthetic.fov_deg must be in (1, 179) degrees, got {fov_deg}")
+    f = (width / 2.0) / np.tan(np.radians(fov_deg) / 2.0)
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0, 0, 1.0]])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenCV camera-to-world float64 [4, 4] at `eye` looking at `target` (world z up)."""
+    eye = np.asarray(eye, np.float64)
+    fwd = np.asarray(target, np.float64) - eye
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, np.asarray(up, np.float64))
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError(f"look_at: view direction {fwd} is parallel to up {up}")
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([right, down, fwd], axis=1)
+    c2w[:3, 3] = eye
+    return c2w
+
+
+def _pixel_rects(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: int,
+                 width: int) -> np.ndarray:
+    """int [P, 4] (v0, v1, u0, u1) image rectangles that may see each part; v0 = v1: culled."""
+    corners = parts.corners().reshape(-1, 3)
+    pc = camera.world_to_camera(corners, c2w).reshape(len(parts), 8, 3)
+    z = pc[..., 2]
+    uv = (pc @ K.T)[..., :2] / np.maximum(z, 1e-9)[..., None]
+    behind = (z < NEAR_M).all(1)
+    straddle = (z < NEAR_M).any(1) & ~behind
+    u0 = np.floor(uv[..., 0].min(1)) - 1
+    u1 = np.ceil(uv[..., 0].max(1)) + 2
+    v0 = np.floor(uv[..., 1].min(1)) - 1
+    v1 = np.ceil(uv[..., 1].max(1)) + 2
+    rect = np.stack([v0, v1, u0, u1], 1)
+    rect = np.where(straddle[:, None], [0, height, 0, width], rect)
+    rect = np.clip(rect, 0, [height, height, width, width]).astype(np.int64)
+    rect[behind] = 0
+    empty = (rect[:, 1] <= rect[:, 0]) | (rect[:, 3] <= rect[:, 2])
+    rect[empty] = 0
+    return rect
+
+
+def cast(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: int, width: int):
+    """Nearest hit per pixel: (t float64 [H, W] z-depth, inf = miss; part int32 [H, W], -1)."""
+    dirs = camera.camera_dirs(K, camera.pixel_grid(height, width)) @ c2w[:3, :3].T
+    origin = c2w[:3, 3]
+    t_best = np.full((height, width), np.inf)
+    part = np.full((height, width), -1, np.int32)
+    rects = _pixel_rects(parts, K, c2w, height, width)
+    for i in np.flatnonzero(rects[:, 1] > rects[:, 0]):
+        v0, v1, u0, u1 = rects[i]
+        o_l = parts.R[i].T @ (origin - parts.center[i])
+        d_l = dirs[v0:v1, u0:u1] @ parts.R[i]
+        t = prim.INTERSECT[parts.kind[i]](o_l, d_l, parts.size[i])
+        view = t_best[v0:v1, u0:u1]
+        closer = t < view
+        view[closer] = t[closer]
+        part[v0:v1, u0:u1][closer] = i
+    return t_best, part, dirs
+
+
+def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Deterministic per-lattice-point value in [0, 1) (integer mixing, uint32 arithmetic)."""
+    h = (ix.astype(np.uint32) * np.uint32(73856093)) ^ (iy.astype(np.uint32) * np.uint32(19349663))
+    h ^= (iz.astype(np.uint32) * np.uint32(83492791)) ^ (seed.astype(np.uint32)
+                                                         * np.uint32(2654435761))
+    h ^= h >> np.uint32(16)
+    h *= np.uint32(0x7FEB352D)
+    h ^= h >> np.uint32(15)
+    h *= np.uint32(0x846CA68B)
+    h ^= h >> np.uint32(16)
+    return h.astype(np.float64) / 4294967296.0
+
+
+def value_noise(p: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Smooth noise float [M] in [0, 1] at points p [M, 3] (lattice units), per-point seed [M]."""
+    base = np.floor(p)
+    f = p - base
+    w = f * f * (3.0 - 2.0 * f)
+    b = base.astype(np.int64)
+    out = np.zeros(len(p))
+    for corner in range(8):
+        o = np.array([(corner >> k) & 1 for k in range(3)])
+        weight = np.prod(np.where(o == 1, w, 1.0 - w), axis=1)
+        out += weight * _hash01(b[:, 0] + o[0], b[:, 1] + o[1], b[:, 2] + o[2], seed)
+    return out
+
+
+def albedo(parts: prim.PartSet, idx: np.ndarray, p_local: np.ndarray) -> np.ndarray:
+    """float32 [M, 3] texture colour of parts idx [M] at local points p_local [M, 3] metres."""
+    q = p_local / parts.tex_scale[idx, None]
+    tex = parts.texture[idx]
+    mix = np.zeros(len(idx))
+    m = tex == prim.CHECKER
+    mix[m] = np.floor(q[m] + 1e-6).sum(1) % 2
+    m = tex == prim.STRIPES
+    mix[m] = np.floor(q[m, 0] + 0.5 * q[m, 2] + 1e-6) % 2
+    m = tex == prim.NOISE
+    seed = parts.tex_seed[idx[m]]
+    mix[m] = np.clip(0.65 * value_noise(q[m], seed) + 0.35 * value_noise(2.7 * q[m], seed + 7)
+                     - 0.1, 0.0, 1.0) * 1.25
+    mix = np.clip(mix, 0.0, 1.0)[:, None]
+    return (parts.color_a[idx] * (1.0 - mix) + parts.color_b[idx] * mix).astype(np.float32)
+
+
+def shade(normals: np.ndarray, view_dirs: np.ndarray) -> np.ndarray:
+    """Lambert factor float [M] for world normals [M, 3] turned to face the viewer."""
+    facing = np.where((np.einsum("mi,mi->m", normals, view_dirs) > 0)[:, None], -normals, normals)
+    out = np.full(len(normals), AMBIENT)
+    for direction, strength in LIGHTS:
+        out += strength * np.clip(facing @ (direction / np.linalg.norm(direction)), 0.0, None)
+    return out
+
+
+def sky(view_dirs: np.ndarray) -> np.ndarray:
+    """float32 [M, 3] colour of rays that hit nothing: a vertical gradient."""
+    elev = view_dirs[:, 2] / np.linalg.norm(view_dirs, axis=1)
+    k = np.clip(elev, 0.0, 1.0)[:, None] ** 0.5
+    return (np.array([0.82, 0.87, 0.93]) * (1 - k) + np.array([0.35, 0.55, 0.85]) * k
+            ).astype(np.float32)
+
+
+def render_frame(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
+                 *, max_depth: float = np.inf) -> Frame:
+    """Render one view; pixels whose z-depth exceeds `max_depth` keep colour and labels."""
+    t, part, dirs = cast(parts, np.asarray(K, np.float64), np.asarray(c2w, np.float64),
+                         height, width)
+    hit = part >= 0
+    idx = part[hit]
+    d = dirs[hit]
+    p_world = c2w[:3, 3] + t[hit][:, None] * d
+    p_local = np.einsum("mji,mj->mi", parts.R[idx], p_world - parts.center[idx])
+    n_world = np.einsum("mij,mj->mi", parts.R[idx],
+                        prim.local_normals(parts.kind[idx], p_local, parts.size[idx]))
+    rgb = np.empty((height, width, 3), np.float32)
+    rgb[hit] = albedo(parts, idx, p_local) * shade(n_world, d)[:, None]
+    rgb[~hit] = sky(dirs[~hit])
+    depth = np.where(hit & (t <= max_depth), t, 0.0).astype(np.float32)
+    semantic = np.zeros((height, width), np.uint16)
+    instance = np.zeros((height, width), np.uint16)
+    semantic[hit] = parts.semantic[idx]
+    instance[hit] = parts.instance[idx]
+    rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
+    return Frame(rgb8, depth, semantic, instance)
+
+
+def lidar_mask(K: np.ndarray, c2w: np.ndarray, height: int, width: int, *,
+               elevations_deg: np.ndarray, azimuth_step_deg: float) -> np.ndarray:
+    """bool [H, W]: the pixels nearest to the beams of a spinning LiDAR at the camera centre.
+
+    Beams at the given elevations (in the level, world-z-up frame) and every
+    `azimuth_step_deg` of azimuth; each beam marks the pixel whose ray is closest in angle
+    (if within about one pixel), as projected Velodyne scans do in KITTI-360's images.
+    """
+    dirs = camera.camera_dirs(K, camera.pixel_grid(height, width)) @ c2w[:3, :3].T
+    dirs = dirs.reshape(-1, 3)
+    elev = np.degrees(np.arctan2(dirs[:, 2], np.hypot(dirs[:, 0], dirs[:, 1])))
+    azim = np.degrees(np.arctan2(dirs[:, 1], dirs[:, 0]))
+    elevations_deg = np.sort(np.asarray(elevations_deg, np.float64))
+    ring = np.clip(np.searchsorted(elevations_deg, elev), 1, len(elevations_deg) - 1)
+    lo, hi = elevations_deg[ring - 1], elevations_deg[ring]
+    ring = np.where(elev - lo < hi - elev, ring - 1, ring)
+    beam_az = np.round(azim / azimuth_step_deg)
+    d_el = elev - elevations_deg[ring]
+    d_az = (azim - beam_az * azimuth_step_deg) * np.cos(np.radians(elev))
+    dist = np.hypot(d_el, d_az)
+    pix_deg = np.degrees(1.0 / K[0, 0]) * 1.0
+    beam = ring.astype(np.int64) * 100_000 + (beam_az.astype(np.int64) + 50_000)
+    order = np.lexsort((dist, beam))
+    first = np.ones(len(order), bool)
+    first[1:] = beam[order][1:] != beam[order][:-1]
+    winners = order[first]
+    winners = winners[dist[winners] <= pix_deg]
+    mask = np.zeros(height * width, bool)
+    mask[winners] = True
+    return mask.reshape(height, width)
+
+
+def render_frames(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: int,
+                  width: int, *, max_depth: float = np.inf) -> dict[str, np.ndarray]:
+    """Stacks rgb [N, H, W, 3], depth [N, H, W], semantic, instance [N, H, W] for poses [N, 4, 4]."""
+    n = len(c2w)
+    out = {"rgb": np.empty((n, height, width, 3), np.uint8),
+           "depth": np.empty((n, height, width), np.float32),
+           "semantic": np.empty((n, height, width), np.uint16),
+           "instance": np.empty((n, height, width), np.uint16)}
+    for i in range(n):
+        frame = render_frame(parts, K, c2w[i], height, width, max_depth=max_depth)
+        for key in out:
+            out[key][i] = getattr(frame, key)
+    return out

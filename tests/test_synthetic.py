@@ -1,0 +1,175 @@
+"""Synthetic scenes: determinism, label content, depth/mesh/pose consistency, street depth modes."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from conftest import REPO
+from panrecon_jax.config import load_config
+from panrecon_jax.data import camera, raycast
+from panrecon_jax.data import primitives as prim
+from panrecon_jax.data import synthetic, synthetic_room
+from panrecon_jax.data.classes import ClassRegistry
+
+ROOM_FRAMES, H, W = 12, 60, 80
+
+
+def _config(source="synthetic_room", **synthetic_overrides):
+    name = "synthetic_street.py" if source == "synthetic_street" else "smoke.py"
+    over = {"data.synthetic.num_frames": ROOM_FRAMES, "data.synthetic.height": H,
+            "data.synthetic.width": W}
+    over.update({f"data.synthetic.{k}": v for k, v in synthetic_overrides.items()})
+    return load_config(str(REPO / "configs" / name), over)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return synthetic.make_synthetic_scene(_config())
+
+
+def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray, k: int = 16):
+    """(distance [M], nearest face [M]) from points to the mesh, over the k faces whose
+    centroids are nearest (an upper bound on the exact distance, so a pass is genuine)."""
+    _, faces = cKDTree(mesh.triangles_center).query(points, k=k)
+    rep = np.repeat(points, k, axis=0)
+    closest = trimesh.triangles.closest_point(mesh.triangles[faces.reshape(-1)], rep)
+    d = np.linalg.norm(closest - rep, axis=1).reshape(-1, k)
+    best = d.argmin(1)
+    return d[np.arange(len(points)), best], faces[np.arange(len(points)), best]
+
+
+def sample_pixels(scene, frames, per_frame, seed=0):
+    """World points, (frame, v, u) of random valid-depth pixels."""
+    rng = np.random.default_rng(seed)
+    pts, where = [], []
+    for i in frames:
+        v, u = np.nonzero(scene.depth[i] > 0)
+        pick = rng.choice(len(v), size=min(per_frame, len(v)), replace=False)
+        v, u = v[pick], u[pick]
+        d = scene.depth[i][v, u].astype(np.float64)
+        pc = camera.camera_dirs(scene.K[i], np.stack([u, v], -1).astype(np.float64)) * d[:, None]
+        pts.append(pc @ scene.c2w[i, :3, :3].T + scene.c2w[i, :3, 3])
+        where.append(np.stack([np.full_like(v, i), v, u], -1))
+    return np.concatenate(pts), np.concatenate(where)
+
+
+# ---- room --------------------------------------------------------------------------------
+def test_room_is_deterministic_from_seed(room):
+    again = synthetic.make_synthetic_scene(_config())
+    for key in ("rgb", "depth", "semantic", "instance", "c2w"):
+        np.testing.assert_array_equal(getattr(room, key), getattr(again, key), err_msg=key)
+    np.testing.assert_array_equal(room.gt_mesh.vertices, again.gt_mesh.vertices)
+    other = synthetic_room.make_room(_config().data.synthetic, seed=1)
+    assert not np.array_equal(room.rgb, other.rgb)
+    assert not np.allclose(room.c2w, other.c2w)
+
+
+def test_room_class_list_matches_the_config():
+    config_names = ClassRegistry.from_specs(load_config(str(REPO / "configs/base.py"))
+                                            .data.classes).names
+    assert ClassRegistry.from_specs(synthetic_room.ROOM_CLASSES).names == config_names
+
+
+def test_room_has_enough_thing_classes_and_instances(room):
+    mesh = room.gt_mesh
+    sem, inst = mesh.vertex_attributes["semantic"], mesh.vertex_attributes["instance"]
+    thing = room.classes.thing_mask()
+    ids = np.unique(inst[inst > 0])
+    assert len(ids) >= 15
+    assert np.array_equal(ids, np.arange(1, len(ids) + 1))  # global ids 1..N
+    assert len(np.unique(sem[inst > 0])) >= 7
+    assert thing[sem[inst > 0]].all() and not thing[sem[inst == 0]].any()
+    # each instance has one class, in the mesh and in every rendered frame
+    per_inst = {int(i): np.unique(sem[inst == i]) for i in ids}
+    assert all(len(v) == 1 for v in per_inst.values())
+    seen = room.instance > 0
+    assert np.array_equal(room.semantic[seen], np.array([per_inst[int(i)][0]
+                                                         for i in room.instance[seen]]))
+    assert not thing[room.semantic[~seen]].any()
+    assert room.semantic.dtype == np.uint16 and room.instance.dtype == np.uint16
+
+
+def test_room_frames_have_valid_depth_and_eye_height_cameras(room):
+    assert (room.depth > 0).mean(axis=(1, 2)).min() > 0.95
+    heights = room.c2w[:, 2, 3]
+    assert heights.min() >= 1.4 and heights.max() <= 1.6
+    parts = prim.PartSet.pack(synthetic_room.room_parts(room.classes,
+                                                        np.random.default_rng(0)))
+    assert prim.surface_distance(parts, room.c2w[:, :3, 3]).min() > 0.2
+
+
+def test_depth_backprojects_onto_gt_mesh_within_1mm(room):
+    pts, _ = sample_pixels(room, range(room.num_frames), 150)
+    dist, _ = mesh_distance(room.gt_mesh, pts)
+    assert dist.max() < 1e-3, f"{(dist >= 1e-3).sum()} points off the mesh, max {dist.max()}"
+
+
+def test_gt_mesh_labels_match_rendered_labels(room):
+    pts, where = sample_pixels(room, range(room.num_frames), 150, seed=1)
+    _, face = mesh_distance(room.gt_mesh, pts)
+    vert = room.gt_mesh.faces[face, 0]
+    f, v, u = where.T
+    for key in ("semantic", "instance"):
+        agree = room.gt_mesh.vertex_attributes[key][vert] == getattr(room, key)[f, v, u]
+        assert agree.mean() > 0.99, key
+
+
+def test_pose_convention_by_reprojection_into_the_next_frame(room):
+    agree, n_seen, n_inside = [], 0, 0
+    for i in range(room.num_frames - 1):
+        pts, where = sample_pixels(room, [i], 400, seed=i)
+        uv, z = camera.project(pts, room.K[i + 1], room.c2w[i + 1])
+        n_inside += ((z > 0) & (uv >= -0.5).all(1) & (uv[:, 0] < W - 0.5)
+                     & (uv[:, 1] < H - 0.5)).sum()
+        # seen in frame i + 1: inside, in front, depth within 5 cm of that frame's depth
+        seen, pix = camera.visible(pts, room.K[i + 1], room.c2w[i + 1], room.depth[i + 1],
+                                   tol=0.05)
+        n_seen += seen.sum()
+        _, v, u = where[seen].T
+        for key in ("semantic", "instance"):
+            label = getattr(room, key)
+            agree.append(label[i + 1].reshape(-1)[pix[seen]] == label[i][v, u])
+    assert n_inside > 500 and n_seen > 0.5 * n_inside  # the rest: occluded in frame i + 1
+    assert np.concatenate(agree).mean() > 0.97
+    # the same check with an OpenGL-style pose (y and z flipped) must fail
+    flip = room.c2w[1] @ np.diag([1.0, -1.0, -1.0, 1.0])
+    pts, _ = sample_pixels(room, [0], 400)
+    assert camera.visible(pts, room.K[1], flip, room.depth[1], tol=0.05)[0].mean() < 0.1
+
+
+def test_same_class_instances_touch(room):
+    mesh = room.gt_mesh
+    sem, inst = mesh.vertex_attributes["semantic"], mesh.vertex_attributes["instance"]
+    for name in ("chair", "cabinet", "box"):
+        ids = np.unique(inst[sem == room.classes.id_of(name)])
+        gaps = [cKDTree(mesh.vertices[inst == a]).query(mesh.vertices[inst == b])[0].min()
+                for a in ids for b in ids if a < b]
+        assert min(gaps) < 0.03, f"no two {name} instances within 3 cm: {min(gaps):.3f} m"
+
+
+def test_objects_are_partly_hidden_and_revisited(room):
+    parts = synthetic_room.room_parts(room.classes, np.random.default_rng(0))
+    ids = np.unique([p.instance for p in parts if p.instance])
+    K = room.K[0]
+    occluded = 0
+    for k in ids:
+        alone = prim.PartSet.pack([p for p in parts if p.instance == k])
+        for i in range(0, room.num_frames, 3):
+            solo = raycast.cast(alone, K, room.c2w[i], H, W)[1] >= 0
+            if solo.sum() > 30 and (room.instance[i][solo] == k).mean() < 0.7:
+                occluded += 1
+                break
+    assert occluded >= 3  # several objects are partly hidden behind others in some view
+    # seen (>= 20 px) in two frames at least a quarter of the trajectory apart
+    counts = np.stack([(room.instance == k).sum(axis=(1, 2)) for k in ids])
+    revisited = [np.ptp(np.flatnonzero(c >= 20)) >= room.num_frames // 4 if (c >= 20).any()
+                 else False for c in counts]
+    assert np.mean(revisited) >= 0.8
+
+
+def test_unknown_source_is_an_error_naming_it():
+    config = _config()
+    config.data.source = "scannet"
+    with pytest.raises(ValueError, match="scannet"):
+        synthetic.make_synthetic_scene(config)
