@@ -60,10 +60,22 @@ def get_config() -> ml_collections.ConfigDict:
     p.features.backend = "simulated"  # simulated | precomputed | onnx | none
     p.features.pca_dim = 64
     p.features.pca_samples = 200_000  # feature vectors sampled across frames to fit the PCA
+    p.features.keep_raw = False  # keep per-frame raw features after the PCA (ours)
+    p.overlays = True  # colour overlays under perception/overlays/
+    p.overlay_alpha = 0.5  # share of the class colour in an overlay (ours)
     p.simulated = ml_collections.ConfigDict()
     p.simulated.preset = "realistic"  # easy | realistic | hard
+    # Failure-mode knobs of the simulated masks (ours); -1 = the preset's value (see
+    # panrecon_jax/perception/simulated_masks.py for what each does).
+    for knob in ("stuff_miss", "min_region", "miss_base", "miss_small", "miss_border",
+                 "confusion", "boundary_px", "jagged", "over_seg", "under_seg", "false_pos",
+                 "score_noise"):
+        p.simulated[knob] = -1.0
+    p.simulated.feature_noise = 0.6  # simulated DINOv2 noise amplitude (ours)
+    p.simulated.feature_instance = 0.3  # instance offset length vs unit class embedding (ours)
+    p.simulated.feature_similarity = 0.5  # cosine of look-alike class embeddings (ours)
     p.precomputed = ml_collections.ConfigDict()
-    p.precomputed.path = ""
+    p.precomputed.path = ""  # folder of <name>.instance.png / .json [/ .semantic.png / .npy]
     p.onnx = ml_collections.ConfigDict()
     p.onnx.groundingdino = ""
     p.onnx.vocab = ""
@@ -74,6 +86,10 @@ def get_config() -> ml_collections.ConfigDict:
     p.onnx.text_threshold = 0.25
     p.onnx.nms_iou = 0.5
     p.onnx.max_box_area = 0.9  # boxes covering more of the image are dropped (ours)
+    p.onnx.gdino_short_side = 800  # Grounding DINO resize (dynamic-size exports)
+    p.onnx.gdino_max_side = 1333
+    p.onnx.dinov2_patch = 14
+    p.onnx.providers = "CPUExecutionProvider"  # comma-separated onnxruntime providers
 
     # ---------------- field ----------------
     c.field = f = ml_collections.ConfigDict()
