@@ -1,0 +1,101 @@
+"""Mesh geometry metrics (culling, self/shifted copies) and per-vertex 3D label metrics."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from panrecon_jax.evaluation.labels3d import mesh_label_metrics
+from panrecon_jax.evaluation.mesh import mesh_metrics, observed_mask
+
+# one camera at the origin looking down +z, 128x128 px, sees |x|, |y| < 0.64 z
+K = np.array([[[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]]])
+C2W = np.eye(4)[None]
+DEPTH = np.full((1, 128, 128), 2.0, np.float32)  # a wall at z = 2 m
+
+
+def plane(z, x0=0.0, size=1.0):
+    m = trimesh.creation.box(extents=(size, size, 1e-9))
+    m.apply_translation([x0, 0, z])
+    return m
+
+
+def test_mesh_against_itself_is_zero_and_against_a_shifted_copy_is_the_shift():
+    kw = dict(K=K, c2w=C2W, depth=DEPTH, n_samples=40_000, seed=3)
+    same = mesh_metrics(plane(2.0), plane(2.0), **kw)
+    assert same["acc_cm"] == 0 and same["comp_cm"] == 0 and same["fscore_5cm"] == 1.0
+    shifted = mesh_metrics(plane(1.98), plane(2.0), **kw)  # 2 cm towards the camera
+    for key in ("acc_cm", "comp_cm", "chamfer_l1_cm"):
+        assert shifted[key] == pytest.approx(2.0, abs=0.05)
+    assert shifted["fscore_5cm"] == 1.0
+    far = mesh_metrics(plane(1.94), plane(2.0), **kw)  # 6 cm: beyond the 5 cm threshold
+    assert far["fscore_5cm"] == 0.0 and far["precision"] == 0.0
+
+
+def test_culling_drops_occluded_and_out_of_view_geometry():
+    visible, occluded, aside = plane(2.0), plane(3.0), plane(2.0, x0=4.0)
+    gt = trimesh.util.concatenate([visible, occluded, aside])
+    kw = dict(K=K, c2w=C2W, depth=DEPTH, n_samples=30_000, seed=0)
+    culled = mesh_metrics(visible, gt, **kw)
+    assert culled["comp_cm"] < 0.5 and culled["recall"] == 1.0
+    assert culled["num_gt_points"] == pytest.approx(10_000, rel=0.05)
+    raw = mesh_metrics(visible, gt, cull=False, **kw)
+    assert raw["comp_cm"] > 50 and raw["recall"] < 0.4
+    pts = np.array([[0, 0, 2.0], [0, 0, 2.04], [0, 0, 2.2], [0, 0, -1.0], [3.0, 0, 2.0]])
+    np.testing.assert_array_equal(observed_mask(pts, K=K, c2w=C2W, depth=DEPTH),
+                                  [True, True, False, False, False])
+    as_callable = observed_mask(pts, K=K, c2w=C2W, depth=lambda i: DEPTH[i])
+    assert as_callable.tolist() == [True, True, False, False, False]
+    no_depth = observed_mask(pts, K=K, c2w=C2W, depth=np.zeros_like(DEPTH))
+    assert not no_depth.any()
+
+
+def test_mesh_metrics_errors_name_the_input():
+    with pytest.raises(ValueError, match="pred_mesh"):
+        mesh_metrics(trimesh.Trimesh(), plane(2.0), K=K, c2w=C2W, depth=DEPTH, n_samples=10)
+    with pytest.raises(ValueError, match="after culling"):
+        mesh_metrics(plane(5.0, x0=9.0), plane(2.0), K=K, c2w=C2W, depth=DEPTH, n_samples=100)
+
+
+THING = np.array([False, True, True])  # 1 floor (stuff), 2 chair (thing)
+
+
+def labelled_sphere(subdivisions):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = m.vertices
+    sem = np.where(v[:, 2] > 0, 2, 1)
+    inst = np.where(sem == 2, np.where(v[:, 0] > 0, 1, 2), 0)
+    m.vertex_attributes["semantic"] = sem
+    m.vertex_attributes["instance"] = inst
+    return m, sem, inst
+
+
+def test_mesh_labels_perfect_merged_and_resampled():
+    gt, sem, inst = labelled_sphere(3)
+    perfect = mesh_label_metrics(gt, sem, np.where(inst > 0, inst + 10, 0), gt,
+                                 num_classes=2, thing_mask=THING)
+    for k in ("mesh_miou", "mesh_mcov", "mesh_pq", "mesh_miou_on_pred", "mesh_mcov_on_pred"):
+        assert perfect[k] == 1.0, k
+    merged = mesh_label_metrics(gt, sem, np.where(inst > 0, 5, 0), gt, num_classes=2,
+                                thing_mask=THING)
+    n1, n2 = (inst == 1).sum(), (inst == 2).sum()
+    assert merged["mesh_mcov"] == pytest.approx((n1 + n2) / (2 * (n1 + n2)))
+    assert merged["mesh_miou"] == 1.0
+    pred, psem, pinst = labelled_sphere(4)  # another tessellation of the same labelled sphere
+    out = mesh_label_metrics(pred, psem, pinst, gt, num_classes=2, thing_mask=THING)
+    assert out["mesh_miou"] > 0.95 and out["mesh_mcov"] > 0.9 and out["mesh_miou_on_pred"] > 0.95
+    assert out["transfer"] == "nearest vertex"
+
+
+def test_mesh_labels_max_distance_turns_far_vertices_into_misses():
+    gt, sem, inst = labelled_sphere(3)
+    top = gt.vertices[:, 2] > 0
+    pred = trimesh.Trimesh(gt.vertices[top], np.zeros((0, 3), int), process=False)
+    loose = mesh_label_metrics(pred, sem[top], inst[top], gt, num_classes=2, thing_mask=THING)
+    strict = mesh_label_metrics(pred, sem[top], inst[top], gt, num_classes=2, thing_mask=THING,
+                                max_dist_m=0.05)
+    # without the limit the lower half borrows chair labels; with it, floor is missed
+    assert strict["mesh_miou"] == pytest.approx(0.5)
+    assert loose["mesh_miou"] < 1.0
+    with pytest.raises(ValueError, match="vertex_attributes lacks"):
+        mesh_label_metrics(pred, sem[top], inst[top], trimesh.creation.icosphere(1),
+                           num_classes=2, thing_mask=THING)
