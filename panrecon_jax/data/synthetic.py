@@ -9,12 +9,15 @@ attributes 'semantic' and 'instance'). Deterministic from the seed.
 
 from __future__ import annotations
 
+import numpy as np
+
+from panrecon_jax.data.classes import instance_palette
 from panrecon_jax.data.scene import Scene
 from panrecon_jax.data.synthetic_room import ROOM_CLASSES, make_room
 
 SOURCES = ("synthetic_room", "synthetic_street")
 
-__all__ = ["ROOM_CLASSES", "SOURCES", "make_room", "make_synthetic_scene"]
+__all__ = ["ROOM_CLASSES", "SOURCES", "make_room", "make_synthetic_scene", "preview"]
 
 
 def make_synthetic_scene(config) -> Scene:
@@ -25,3 +28,29 @@ def make_synthetic_scene(config) -> Scene:
     if source == "synthetic_street":
         raise NotImplementedError("data.source='synthetic_street' is not available yet")
     raise ValueError(f"data.source={source!r} is not a synthetic scene; expected one of {SOURCES}")
+
+
+def _depth_colors(depth: np.ndarray, max_depth: float) -> np.ndarray:
+    """uint8 [H, W, 3]: near = yellow, far = blue, no depth = black."""
+    x = np.clip(depth / max(max_depth, 1e-6), 0.0, 1.0)[..., None]
+    rgb = np.array([250, 230, 40]) * (1 - x) + np.array([40, 50, 150]) * x
+    return np.where(depth[..., None] > 0, rgb, 0).astype(np.uint8)
+
+
+def preview(scene: Scene, frames: int = 4) -> np.ndarray:
+    """uint8 [rows * H, 4 * W, 3]: rgb | depth | semantic | instance for `frames` spread frames."""
+    idx = np.unique(np.linspace(0, scene.num_frames - 1, max(1, frames)).round().astype(int))
+    depth = np.stack([np.asarray(scene.depth[int(i)]) for i in idx])
+    max_depth = float(np.percentile(depth[depth > 0], 99)) if (depth > 0).any() else 1.0
+    class_colors = scene.classes.colors() if scene.classes is not None else None
+    rows = []
+    for k, i in enumerate(idx):
+        cols = [np.asarray(scene.rgb[int(i)]), _depth_colors(depth[k], max_depth)]
+        if scene.has_labels:
+            sem = np.asarray(scene.semantic[int(i)])
+            inst = np.asarray(scene.instance[int(i)])
+            cols.append(class_colors[np.minimum(sem, len(class_colors) - 1)]
+                        if class_colors is not None else instance_palette(int(sem.max()) + 1)[sem])
+            cols.append(instance_palette(int(inst.max()) + 1)[inst])
+        rows.append(np.concatenate(cols, axis=1))
+    return np.concatenate(rows, axis=0)
