@@ -376,3 +376,18 @@ def test_write_exports_lays_out_the_export_folder(tmp_path):
     assert image.shape == (round(24 * scale), round(32 * scale), 3)
     cloud = meshes.read_labelled_ply(out / "pointcloud.ply")
     np.testing.assert_array_equal(cloud["panoptic"], sem * 1000 + ins)
+
+
+def test_up_from_cameras_snaps_to_the_nearest_axis_only_when_close():
+    def cams(tilt_deg):
+        # cameras looking horizontally (z-up world), pitched down by tilt_deg
+        t = np.radians(tilt_deg)
+        R = np.array([[1.0, 0, 0], [0, -np.sin(t), np.cos(t)], [0, -np.cos(t), -np.sin(t)]])
+        c2w = np.tile(np.eye(4), (3, 1, 1))
+        c2w[:, :3, :3] = R
+        return c2w
+    np.testing.assert_allclose(figures.up_from_cameras(cams(0.0)), [0, 0, 1], atol=1e-12)
+    np.testing.assert_array_equal(figures.up_from_cameras(cams(8.0)), [0, 0, 1])
+    up = figures.up_from_cameras(cams(30.0))
+    np.testing.assert_allclose(up, [0, np.sin(np.radians(30)), np.cos(np.radians(30))],
+                               atol=1e-12)

@@ -85,14 +85,23 @@ def comparison_figure(gt: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarra
     return image_grid(rows, column_titles=("GT", "prediction"))
 
 
-def up_from_cameras(c2w: np.ndarray) -> np.ndarray:
-    """float [3] world up estimated from OpenCV poses c2w [N, 4, 4]: mean camera -y axis."""
+def up_from_cameras(c2w: np.ndarray, *, snap_deg: float = 10.0) -> np.ndarray:
+    """float [3] world up from OpenCV poses c2w [N, 4, 4]: the mean camera -y axis.
+
+    Within snap_deg of a world axis it snaps to that axis: scans are mostly axis-aligned
+    (z-up ScanNet, KITTI-360) and cameras tilt, so the mean is a few degrees off.
+    """
     c2w = np.asarray(c2w, np.float64)
     up = -c2w[:, :3, 1].mean(0)
     norm = np.linalg.norm(up)
     if not np.isfinite(norm) or norm < 1e-6:
         raise ValueError("up_from_cameras: camera up axes cancel out; pass `up` explicitly")
-    return up / norm
+    up = up / norm
+    axis = np.zeros(3)
+    axis[np.argmax(np.abs(up))] = np.sign(up[np.argmax(np.abs(up))])
+    if np.degrees(np.arccos(np.clip(up @ axis, -1.0, 1.0))) <= snap_deg:
+        return axis
+    return up
 
 
 def _basis(up: np.ndarray) -> np.ndarray:
@@ -153,11 +162,11 @@ def top_view(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, *,
     counts = np.prod(bb_hi - bb_lo + 1, axis=1)
     # Chunks of faces whose bounding boxes hold at most max_candidates pixels together.
     chunk_id = np.cumsum(counts) // max(max_candidates, 1)
+    face_z = local[:, 2][faces]  # [F, 3]
+    face_rgb = colors[faces].astype(np.float64) * shade[:, None, None]  # [F, 3, 3]
     for c in np.unique(chunk_id):
         sel = np.flatnonzero(chunk_id == c)
-        _raster_chunk(sel, tri, bb_lo, bb_hi, counts, local[faces][:, :, 2],
-                      colors[faces].astype(np.float64) * shade[:, None, None], width,
-                      zbuf, cbuf)
+        _raster_chunk(sel, tri, bb_lo, bb_hi, counts, face_z, face_rgb, width, zbuf, cbuf)
     return np.round(cbuf).astype(np.uint8).reshape(height, width, 3)
 
 
