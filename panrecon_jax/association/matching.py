@@ -1,0 +1,133 @@
+"""2D/3D id association by IoU, the class vote of each 3D instance and the 2D label rewrite.
+
+Axis names as in association/graph.py (Q thing masks of all frames, N 3D instances). The
+IoU of 3D instance n and mask q is counted in pixels of q's frame that the coverage render
+covers (pixels the mesh does not reach, e.g. sky or depth holes, are in neither), which is
+what the per-(mask, node) overlap counts give without a second pass over the images.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from panrecon_jax.association.graph import Observations
+from panrecon_jax.perception.labels import FrameLabels
+
+
+def instance_mask_iou(obs: Observations, node_instance: np.ndarray):
+    """Candidate pairs: mask q int64 [P], 3D instance n int64 [P] (>= 1) and their IoU [P]."""
+    node_instance = np.asarray(node_instance, np.int64)
+    n1 = int(node_instance.max()) + 1 if node_instance.size else 1
+    q = obs.mask_frame.shape[0]
+    mask_area = np.bincount(obs.hit_mask, weights=obs.hit_count, minlength=q)
+    inst = node_instance[obs.hit_node]
+    sel = inst > 0
+    key, inv = np.unique(obs.hit_mask[sel] * n1 + inst[sel], return_inverse=True)
+    inter = np.bincount(inv.reshape(-1), weights=obs.hit_count[sel], minlength=key.size)
+    pq, pn = key // n1, key % n1
+    vinst = node_instance[obs.vis_node]
+    vsel = vinst > 0
+    fkey, finv = np.unique(obs.vis_frame[vsel] * n1 + vinst[vsel], return_inverse=True)
+    farea = np.bincount(finv.reshape(-1), weights=obs.vis_area[vsel], minlength=fkey.size)
+    proj = farea[np.searchsorted(fkey, obs.mask_frame[pq] * n1 + pn)]
+    iou = inter / np.maximum(mask_area[pq] + proj - inter, 1.0)
+    return pq, pn, iou
+
+
+def assign_per_frame(frame: np.ndarray, row: np.ndarray, col: np.ndarray, iou: np.ndarray,
+                     *, min_iou: float) -> np.ndarray:
+    """One-to-one matches per frame (Hungarian on IoU): bool [P] of the candidate pairs kept.
+
+    frame, row, col: int [P] frame, row id (e.g. mask) and column id (e.g. instance) of each
+    candidate pair with its iou [P]; pairs below `min_iou` are never kept.
+    """
+    keep = np.zeros(frame.shape[0], bool)
+    ok = np.flatnonzero(iou >= min_iou)
+    if ok.size == 0:
+        return keep
+    ok = ok[np.argsort(frame[ok], kind="stable")]
+    bounds = np.flatnonzero(np.r_[True, frame[ok][1:] != frame[ok][:-1], True])
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        sel = ok[lo:hi]
+        ur, ri = np.unique(row[sel], return_inverse=True)
+        uc, ci = np.unique(col[sel], return_inverse=True)
+        if ur.size == sel.size and uc.size == sel.size:  # no conflict: every pair is a match
+            keep[sel] = True
+            continue
+        m = np.zeros((ur.size, uc.size))
+        m[ri.reshape(-1), ci.reshape(-1)] = iou[sel]
+        r, c = linear_sum_assignment(m, maximize=True)
+        pair = np.full((ur.size, uc.size), -1, np.int64)
+        pair[ri.reshape(-1), ci.reshape(-1)] = sel
+        chosen = pair[r, c]
+        keep[chosen[chosen >= 0]] = True
+    return keep
+
+
+def match_masks(obs: Observations, node_instance: np.ndarray, *, match_iou: float) -> np.ndarray:
+    """3D instance int64 [Q] matched to every mask (0 = unmatched: no instance supervision)."""
+    pq, pn, iou = instance_mask_iou(obs, node_instance)
+    keep = assign_per_frame(obs.mask_frame[pq], pq, pn, iou, min_iou=match_iou)
+    out = np.zeros(obs.mask_frame.shape[0], np.int64)
+    out[pq[keep]] = pn[keep]
+    return out
+
+
+def instance_classes(mask_instance: np.ndarray, mask_class: np.ndarray, mask_score: np.ndarray,
+                     *, num_instances: int, num_classes: int) -> np.ndarray:
+    """Class int64 [N + 1] of each instance: score-weighted vote of its masks (0: no masks).
+
+    mask_instance, mask_class: int [Q]; mask_score: float [Q]; num_classes counts void (C + 1).
+    """
+    n1, c1 = int(num_instances) + 1, int(num_classes)
+    sel = mask_instance > 0
+    w = np.maximum(np.asarray(mask_score, np.float64)[sel], 1e-3)  # a zero score still counts
+    votes = np.bincount(mask_instance[sel] * c1 + mask_class[sel], weights=w,
+                        minlength=n1 * c1).reshape(n1, c1)
+    cls = np.argmax(votes, axis=1)
+    cls[votes.max(axis=1) <= 0] = 0
+    cls[0] = 0
+    return cls.astype(np.int64)
+
+
+def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
+                   mask_local: np.ndarray, mask_instance: np.ndarray, mask_score: np.ndarray,
+                   instance_class: np.ndarray) -> tuple[list[FrameLabels], list[np.ndarray]]:
+    """Frames with global instance ids and corrected semantics, and their ignore masks.
+
+    Matched masks take their 3D instance's id and class; unmatched thing masks keep their
+    semantic label but lose the instance (id 0) and are flagged in the ignore mask bool [H, W]
+    (True: no instance loss there). instance_class: int [N + 1] of the global ids.
+    """
+    n1 = instance_class.shape[0]
+    order = np.argsort(mask_frame, kind="stable")
+    bounds = np.searchsorted(mask_frame[order], np.arange(len(labels) + 1))
+    out, ignore = [], []
+    cls32 = instance_class.astype(np.int32)
+    for f, lab in enumerate(labels):
+        qs = order[bounds[f]:bounds[f + 1]]
+        m1 = lab.num_instances + 1
+        lut = np.zeros(m1, np.int64)
+        lut[mask_local[qs]] = mask_instance[qs]
+        thing = np.zeros(m1, bool)
+        thing[mask_local[qs]] = True
+        score = np.zeros(n1, np.float32)
+        hit = mask_instance[qs] > 0
+        score[mask_instance[qs][hit]] = mask_score[qs][hit]
+        inst = lut[lab.instance]
+        sem = np.where(inst > 0, instance_class[inst], lab.semantic)
+        out.append(FrameLabels(semantic=sem.astype(np.uint16), instance=inst.astype(np.uint16),
+                               instance_class=cls32, instance_score=score))
+        ignore.append(thing[lab.instance] & (inst == 0))
+    return out, ignore
+
+
+def stuff_class(semantic_counts: np.ndarray, thing: np.ndarray) -> np.ndarray:
+    """int64 [n] most frequent stuff class of each row of pixel counts [n, C + 1] (0 if none)."""
+    counts = np.where(thing[None, :] | (np.arange(thing.shape[0]) == 0)[None, :], 0,
+                      semantic_counts)
+    best = np.argmax(counts, axis=1)
+    return np.where(counts.max(axis=1) > 0, best, 0).astype(np.int64)

@@ -1,0 +1,93 @@
+"""Which mesh vertices a frame sees, and which superface covers each pixel (a splat render).
+
+A vertex is seen when it projects inside the image, lies in front of the camera and its camera
+depth agrees with the frame's depth within `tol` m (observed depth, rendered depth where the
+sensor has a hole): `panrecon_jax.data.camera.visible`. The coverage render gives each pixel
+the label of the nearest seen vertex in the image when that vertex is close enough to cover it
+(radius 0.75 x its projected edge spacing + 1 px: the largest gap between vertex projections
+on a regular mesh) and the pixel's depth agrees with the vertex depth within `tol`: a cheap,
+vectorised stand-in for a z-buffer raster of the faces (seen vertices already passed the
+depth test, so no second z-test is needed). Pixels without depth stay uncovered (-1).
+
+Images here may be subsampled by `stride`: pixel [i, j] of the coarse image is pixel
+[i * stride, j * stride] of the full one, and `scaled_intrinsics` gives the matching K.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from panrecon_jax.data import camera
+
+
+def scaled_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
+    """K float64 [3, 3] of the image subsampled as image[::stride, ::stride]."""
+    K = np.array(K, np.float64)
+    K[:2] /= float(stride)
+    return K
+
+
+def vertex_spacing(vertices: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Mean length float64 [V] (m) of the mesh edges int [E, 2] at each vertex (0 if none)."""
+    n = vertices.shape[0]
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    total = np.bincount(edges[:, 0], length, n) + np.bincount(edges[:, 1], length, n)
+    count = np.bincount(edges[:, 0], minlength=n) + np.bincount(edges[:, 1], minlength=n)
+    return total / np.maximum(count, 1)
+
+
+def merged_depth(depth: np.ndarray, rendered_depth: np.ndarray | None) -> np.ndarray:
+    """float32 [H, W] observed depth (m) with the rendered depth filling its holes (0 = none)."""
+    depth = np.asarray(depth, np.float32)
+    depth = np.where(np.isfinite(depth), depth, 0.0)
+    if rendered_depth is None:
+        return depth
+    rendered_depth = np.asarray(rendered_depth, np.float32)
+    if rendered_depth.shape != depth.shape:
+        raise ValueError(f"rendered depth {rendered_depth.shape} must match depth {depth.shape}")
+    fill = np.isfinite(rendered_depth) & (rendered_depth > 0)
+    return np.where(depth > 0, depth, np.where(fill, rendered_depth, 0.0)).astype(np.float32)
+
+
+def seen_vertices(vertices: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth: np.ndarray, *,
+                  tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seen vertex ids int64 [n], their flat pixel int64 [n] and camera depth float64 [n] (m).
+
+    vertices: float64 [V, 3] world m; depth: float32 [H, W] m (0 = none, holes pre-filled).
+    """
+    seen, pix = camera.visible(vertices, K, c2w, depth, tol=tol)
+    idx = np.flatnonzero(seen)
+    z = camera.world_to_camera(vertices[idx], c2w)[:, 2]
+    return idx, pix[idx], z
+
+
+def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m: np.ndarray,
+                    focal: float, depth: np.ndarray, *, tol: float) -> np.ndarray:
+    """int64 [H, W] label of the seen vertex covering each pixel, -1 where none does.
+
+    labels: int [n] label of each seen vertex (e.g. its superface); pix: int [n] flat pixel;
+    z: float [n] camera depth m; radius_m: float [n] vertex spacing m; focal: pixels;
+    depth: float [H, W] m used for the agreement test.
+    """
+    h, w = depth.shape
+    out = np.full(h * w, -1, np.int64)
+    if pix.size == 0:
+        return out.reshape(h, w)
+    # One vertex per pixel: the first in vertex order (all passed the depth test).
+    upix, first = np.unique(pix, return_index=True)
+    out[upix] = labels[first]
+    zimg = np.zeros(h * w)
+    zimg[upix] = z[first]
+    rimg = np.zeros(h * w)
+    rimg[upix] = 0.75 * focal * radius_m[first] / np.maximum(z[first], 1e-6) + 1.0
+    empty = (out < 0).reshape(h, w)
+    if not empty.any():
+        return out.reshape(h, w)
+    dist, (iy, ix) = ndimage.distance_transform_edt(empty, return_indices=True)
+    near = (iy * w + ix).reshape(-1)
+    d = np.asarray(depth, np.float64).reshape(-1)
+    ok = (empty.reshape(-1) & (dist.reshape(-1) <= rimg[near]) & (d > 0)
+          & (np.abs(d - zimg[near]) <= tol))
+    out[ok] = out[near[ok]]
+    return out.reshape(h, w)

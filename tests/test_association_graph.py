@@ -1,0 +1,231 @@
+"""The vote graph: sparse votes against a loop over the definitions, and known-answer scenes."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import assoc_scenes as sc
+from panrecon_jax.association import associate, graph, matching
+from panrecon_jax.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(str(REPO / "configs" / "smoke.py")).association
+
+
+def _random_observations(rng, s=14, f=6):
+    """Frames see random nodes; 1-3 masks per frame take random, disjoint shares of them."""
+    mask_frame, hit_mask, hit_node, hit_count = [], [], [], []
+    vis_frame, vis_node, vis_area, vis_lab = [], [], [], []
+    q = 0
+    for fr in range(f):
+        nodes = np.flatnonzero(rng.random(s) < 0.7)
+        area = rng.integers(5, 40, nodes.size)
+        m = int(rng.integers(1, 4))
+        share = rng.dirichlet(np.ones(m + 1) * 0.4, nodes.size)  # last column: no mask
+        counts = np.floor(share[:, :m] * area[:, None]).astype(np.int64)
+        for j in range(m):
+            nz = counts[:, j] > 0
+            hit_mask += [q + j] * int(nz.sum())
+            hit_node += nodes[nz].tolist()
+            hit_count += counts[nz, j].tolist()
+        mask_frame += [fr] * m
+        q += m
+        vis_frame += [fr] * nodes.size
+        vis_node += nodes.tolist()
+        vis_area += area.tolist()
+        vis_lab += rng.integers(0, area + 1).tolist()
+    a = lambda x: np.asarray(x, np.int64)  # noqa: E731
+    return graph.Observations(
+        num_nodes=s, num_frames=f, mask_frame=a(mask_frame), mask_local=a(mask_frame) * 0 + 1,
+        mask_class=a(mask_frame) * 0 + 3, mask_score=np.ones(q), hit_mask=a(hit_mask),
+        hit_node=a(hit_node), hit_count=a(hit_count), vis_frame=a(vis_frame),
+        vis_node=a(vis_node), vis_area=a(vis_area), vis_labelled=a(vis_lab),
+        node_semantic=np.zeros((s, 4), np.int64))
+
+
+def _reference_votes(obs, thr, min_lab):
+    """The module docstring's rules, one mask at a time with Python sets."""
+    pos, neg = {}, {}
+    area = {(f, n): a for f, n, a in zip(obs.vis_frame, obs.vis_node, obs.vis_area)}
+    lab = {(f, n): l >= min_lab * a for f, n, a, l in
+           zip(obs.vis_frame, obs.vis_node, obs.vis_area, obs.vis_labelled)}
+    for q in range(obs.mask_frame.size):
+        f = obs.mask_frame[q]
+        rows = obs.hit_mask == q
+        nodes, cnt = obs.hit_node[rows], obs.hit_count[rows]
+        if nodes.size == 0:
+            continue
+        u = cnt / np.array([area[(f, n)] for n in nodes])
+        best = max(range(nodes.size), key=lambda i: (u[i], cnt[i], -nodes[i]))
+        c = nodes[best]
+        members = set(nodes[u > thr].tolist())
+        for k in members - {c}:
+            e = (min(k, c), max(k, c))
+            pos[e] = pos.get(e, 0) + 1
+        outside = {n for (ff, n), ok in lab.items() if ff == f and ok} - set(nodes.tolist())
+        for a_, b_ in itertools.product(members, outside):
+            e = (min(a_, b_), max(a_, b_))
+            neg[e] = neg.get(e, 0) + 1
+    return pos, neg
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sparse_votes_equal_the_per_mask_definition(seed):
+    obs = _random_observations(np.random.default_rng(seed))
+    v = graph.vote(obs, overlap_threshold=0.3, negative_min_labelled=0.5)
+    pos, neg = _reference_votes(obs, 0.3, 0.5)
+    got = {(a, b): (p, n) for a, b, p, n in zip(v.edge_a, v.edge_b, v.positive, v.negative)}
+    assert set(got) == set(pos) and len(pos) > 0
+    for e, (p, n) in got.items():
+        assert (p, n) == (pos[e], neg.get(e, 0)), e
+
+
+def test_compact_labels_orders_by_size_and_drops_small():
+    out = graph.compact_labels(np.array([5, 5, -1, 2, 7, 7, 7, 2]), min_size=2)
+    np.testing.assert_array_equal(out, [2, 2, 0, 3, 1, 1, 1, 3])
+    out = graph.compact_labels(np.array([5, 5, 2, 7, 7, 7]), min_size=3)
+    np.testing.assert_array_equal(out, [0, 0, 0, 1, 1, 1])
+
+
+def test_hungarian_is_one_to_one_and_respects_the_threshold():
+    frame = np.zeros(4, np.int64)
+    row, col = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+    keep = matching.assign_per_frame(frame, row, col, np.array([0.9, 0.8, 0.85, 0.1]),
+                                     min_iou=0.25)
+    np.testing.assert_array_equal(keep, [False, True, True, False])  # 0.8 + 0.85 > 0.9 + 0.1
+
+
+# ---------------------------------------------------------------- known-answer scenes
+TWO_BOXES = dict(centers=[(-0.3, 0.0, 0.2), (0.3, 0.0, 0.2)], halves=[(0.25, 0.25, 0.2)] * 2,
+                 classes=[sc.CHAIR, sc.TABLE])
+
+
+@pytest.fixture(scope="module")
+def two_boxes():
+    parts = sc.box_parts(**TWO_BOXES)
+    c2w = sc.orbit(12)
+    return (c2w,) + sc.render(parts, c2w)
+
+
+def _dominant(pred, gt, g):
+    ids, cnt = np.unique(pred[gt == g], return_counts=True)
+    return ids[np.argmax(cnt)], cnt.max() / cnt.sum()
+
+
+def _check_two_boxes(res, gt):
+    (a, pa), (b, pb) = _dominant(res.vertex_instance, gt, 1), _dominant(res.vertex_instance, gt, 2)
+    assert a > 0 and b > 0 and a != b
+    assert pa > 0.9 and pb > 0.9
+    assert (res.vertex_instance[gt == 0] == 0).mean() > 0.97
+    assert res.num_instances == 2
+    return a, b
+
+
+def test_two_boxes_side_by_side_are_two_instances(two_boxes, cfg):
+    c2w, mesh, K, depth, sem, inst = two_boxes
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    a, b = _check_two_boxes(res, mesh.vertex_attributes["instance"])
+    assert res.instance_class[a] == sc.CHAIR and res.instance_class[b] == sc.TABLE
+    floor = mesh.vertex_attributes["semantic"] == sc.FLOOR
+    assert (res.vertex_class[floor] == sc.FLOOR).mean() > 0.97
+    # Every frame's masks took the global id of their box.
+    for f, lab in enumerate(res.associated):
+        for g, want in ((1, a), (2, b)):
+            px = inst[f] == g
+            if px.sum() > 20:
+                assert (lab.instance[px] == want).mean() > 0.95
+        assert not res.instance_ignore[f].any()
+
+
+def test_one_merged_mask_does_not_join_the_boxes(two_boxes, cfg):
+    c2w, mesh, K, depth, sem, inst = two_boxes
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(1), merge={5: (1, 2)})
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    gt = mesh.vertex_attributes["instance"]
+    _check_two_boxes(res, gt)
+    # The merged frame did vote for edges across the boxes; the other frames' -1s cut them.
+    node_gt = np.array([np.bincount(gt[res.segment == i]).argmax()
+                        for i in range(res.superpoints.shape[0])])
+    g = res.graph
+    across = node_gt[g["edge_a"]] * node_gt[g["edge_b"]] == 2
+    assert across.any() and (g["positive"][across] >= 1).all()
+    assert (g["negative"][across] >= g["positive"][across]).all()
+
+
+def test_random_per_frame_ids_do_not_change_the_result(two_boxes, cfg):
+    c2w, mesh, K, depth, sem, inst = two_boxes
+    runs = [associate(mesh, K, c2w, depth, sc.gt_labels(sem, inst, np.random.default_rng(s)),
+                      sc.CLASSES, cfg) for s in (3, 4)]
+    np.testing.assert_array_equal(runs[0].vertex_instance, runs[1].vertex_instance)
+    np.testing.assert_array_equal(runs[0].graph["positive"], runs[1].graph["positive"])
+
+
+def test_a_misclassified_frame_is_corrected_by_the_vote(two_boxes, cfg):
+    c2w, mesh, K, depth, sem, inst = two_boxes
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(2), relabel={3: (1, sc.BOX)})
+    px = inst[3] == 1
+    assert (labels[3].semantic[px] == sc.BOX).all()  # the raw label is wrong there
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    a, _ = _check_two_boxes(res, mesh.vertex_attributes["instance"])
+    assert res.instance_class[a] == sc.CHAIR
+    assert (res.associated[3].semantic[px] == sc.CHAIR).mean() > 0.95
+    assert (res.associated[3].semantic[~px] == labels[3].semantic[~px]).mean() > 0.99
+
+
+def test_an_unmatched_mask_is_dropped_and_flagged(two_boxes, cfg):
+    c2w, mesh, K, depth, sem, inst = two_boxes
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(5))
+    lab = labels[7]
+    blob = np.zeros_like(lab.instance, bool)
+    blob[50:58, 2:10] = True  # a false positive on the floor, in one frame only
+    assert (inst[7][blob] == 0).all() and (depth[7][blob] > 0).all()
+    m = lab.num_instances + 1
+    labels[7] = type(lab)(semantic=np.where(blob, sc.CHAIR, lab.semantic),
+                          instance=np.where(blob, m, lab.instance),
+                          instance_class=np.r_[lab.instance_class, sc.CHAIR],
+                          instance_score=np.r_[lab.instance_score, 0.5])
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    _check_two_boxes(res, mesh.vertex_attributes["instance"])
+    assert res.instance_ignore[7][blob].all() and (res.associated[7].instance[blob] == 0).all()
+    assert res.instance_ignore[7].sum() == blob.sum()
+
+
+def test_an_object_seen_in_far_apart_frames_keeps_one_id(cfg):
+    parts = sc.box_parts([(0.0, 0.0, 0.2)], [(0.25, 0.25, 0.2)], [sc.CHAIR])
+    look = sc.orbit(4, span_deg=30)
+    away = sc.orbit(4, start_deg=40, span_deg=30, target=(1.4, 1.4, 0.0))  # box off-view
+    back = sc.orbit(4, start_deg=100, span_deg=30)
+    c2w = np.concatenate([look, away, back])
+    mesh, K, depth, sem, inst = sc.render(parts, c2w)
+    assert (inst[4:8] == 0).all() and (inst[:4] > 0).any() and (inst[8:] > 0).any()
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    assert res.num_instances == 1
+    assert {int(x) for lab in res.associated for x in np.unique(lab.instance)} == {0, 1}
+    tcfg = cfg.copy_and_resolve_references()
+    tcfg.method = "tracking"
+    trk = associate(mesh, K, c2w, depth, labels, sc.CLASSES, tcfg)
+    first, last = np.unique(trk.associated[0].instance), np.unique(trk.associated[11].instance)
+    assert trk.num_instances == 2 and set(first) != set(last)  # the tracker loses it
+
+
+def test_bad_inputs_name_the_field(two_boxes, cfg):
+    c2w, mesh, K, depth, sem, inst = two_boxes
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="K must be"):
+        associate(mesh, K[:3], c2w, depth, labels, sc.CLASSES, cfg)
+    with pytest.raises(ValueError, match="depth has"):
+        associate(mesh, K, c2w, depth[:3], labels, sc.CLASSES, cfg)
+    bad = cfg.copy_and_resolve_references()
+    bad.method = "dava"
+    with pytest.raises(ValueError, match="method"):
+        associate(mesh, K, c2w, depth, labels, sc.CLASSES, bad)
