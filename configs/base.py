@@ -161,6 +161,9 @@ def get_config() -> ml_collections.ConfigDict:
     a.overlap_threshold = 0.5  # U above which a node votes for the centre (ours)
     a.match_iou = 0.25  # 2D/3D IoU needed to associate (ours)
     a.min_instance_nodes = 1
+    a.min_member_ratio = 0.2  # a node is a thing if in a mask in >= this share of its labelled views (ours)
+    a.negative_min_labelled = 0.5  # nodes mostly on unknown pixels cast no -1 votes (ours)
+    a.pixel_stride = 1  # association reads every k-th pixel (ours; 2 for 640x480 speed)
 
     # ---------------- eval ----------------
     c.eval = e = ml_collections.ConfigDict()
