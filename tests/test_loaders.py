@@ -396,6 +396,10 @@ def test_synthetic_scene_round_trips_through_the_sevenscenes_writer(tmp_path):
     if scene.has_labels:
         np.testing.assert_array_equal(back.semantic[:], np.asarray(scene.semantic[:]))
         np.testing.assert_array_equal(back.instance[:], np.asarray(scene.instance[:]))
+    if scene.gt_mesh is not None:
+        for key in ("semantic", "instance"):
+            np.testing.assert_array_equal(back.gt_mesh.vertex_attributes[key],
+                                          scene.gt_mesh.vertex_attributes[key])
 
 
 # ---- real data: redkitchen-50 ---------------------------------------------------------------
