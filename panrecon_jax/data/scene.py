@@ -55,8 +55,10 @@ class LazyFrames:
         if isinstance(index, (int, np.integer)):
             return self._read(int(index))
         idx = np.arange(len(self))[index]
-        return np.stack([self._read(int(i)) for i in idx]) if len(idx) else \
-            np.zeros((0, *self.shape[1:]), self.dtype)
+        out = np.empty((len(idx), *self.shape[1:]), self.dtype)  # filled in place: 1x peak memory
+        for k, i in enumerate(idx):
+            out[k] = self._read(int(i))
+        return out
 
     def select(self, indices: Sequence[int]) -> "LazyFrames":
         return LazyFrames([self.paths[i] for i in indices], self.reader, self.shape[1:],
