@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from panrecon_jax.data import camera
 from panrecon_jax.data import primitives as prim
 from panrecon_jax.data import raycast
 from panrecon_jax.data.classes import ClassRegistry
@@ -47,6 +48,14 @@ def render(parts, c2w):
     mesh = prim.labelled_mesh(ps, max_edge=0.04)
     return (mesh, np.repeat(K[None], len(c2w), 0), frames["depth"], frames["semantic"],
             frames["instance"])
+
+
+def seen_once(mesh, K, c2w, depth, tol=0.05) -> np.ndarray:
+    """bool [V]: vertices some frame sees (a box's bottom face on the floor is never seen)."""
+    seen = np.zeros(len(mesh.vertices), bool)
+    for f in range(len(c2w)):
+        seen |= camera.visible(np.asarray(mesh.vertices), K[f], c2w[f], depth[f], tol=tol)[0]
+    return seen
 
 
 def gt_labels(semantic, instance, rng: np.random.Generator, *, merge=None,

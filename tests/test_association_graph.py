@@ -120,7 +120,10 @@ def _dominant(pred, gt, g):
     return ids[np.argmax(cnt)], cnt.max() / cnt.sum()
 
 
-def _check_two_boxes(res, gt):
+def _check_two_boxes(res, mesh, K, c2w, depth):
+    """Seen vertices of each box carry one id of their own; the floor carries none."""
+    seen = sc.seen_once(mesh, K, c2w, depth)
+    gt = np.where(seen, mesh.vertex_attributes["instance"], -1)
     (a, pa), (b, pb) = _dominant(res.vertex_instance, gt, 1), _dominant(res.vertex_instance, gt, 2)
     assert a > 0 and b > 0 and a != b
     assert pa > 0.9 and pb > 0.9
@@ -133,7 +136,7 @@ def test_two_boxes_side_by_side_are_two_instances(two_boxes, cfg):
     c2w, mesh, K, depth, sem, inst = two_boxes
     labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
-    a, b = _check_two_boxes(res, mesh.vertex_attributes["instance"])
+    a, b = _check_two_boxes(res, mesh, K, c2w, depth)
     assert res.instance_class[a] == sc.CHAIR and res.instance_class[b] == sc.TABLE
     floor = mesh.vertex_attributes["semantic"] == sc.FLOOR
     assert (res.vertex_class[floor] == sc.FLOOR).mean() > 0.97
@@ -151,7 +154,7 @@ def test_one_merged_mask_does_not_join_the_boxes(two_boxes, cfg):
     labels = sc.gt_labels(sem, inst, np.random.default_rng(1), merge={5: (1, 2)})
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
     gt = mesh.vertex_attributes["instance"]
-    _check_two_boxes(res, gt)
+    _check_two_boxes(res, mesh, K, c2w, depth)
     # The merged frame did vote for edges across the boxes; the other frames' -1s cut them.
     node_gt = np.array([np.bincount(gt[res.segment == i]).argmax()
                         for i in range(res.superpoints.shape[0])])
@@ -175,7 +178,7 @@ def test_a_misclassified_frame_is_corrected_by_the_vote(two_boxes, cfg):
     px = inst[3] == 1
     assert (labels[3].semantic[px] == sc.BOX).all()  # the raw label is wrong there
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
-    a, _ = _check_two_boxes(res, mesh.vertex_attributes["instance"])
+    a, _ = _check_two_boxes(res, mesh, K, c2w, depth)
     assert res.instance_class[a] == sc.CHAIR
     assert (res.associated[3].semantic[px] == sc.CHAIR).mean() > 0.95
     assert (res.associated[3].semantic[~px] == labels[3].semantic[~px]).mean() > 0.99
@@ -194,7 +197,7 @@ def test_an_unmatched_mask_is_dropped_and_flagged(two_boxes, cfg):
                           instance_class=np.r_[lab.instance_class, sc.CHAIR],
                           instance_score=np.r_[lab.instance_score, 0.5])
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
-    _check_two_boxes(res, mesh.vertex_attributes["instance"])
+    _check_two_boxes(res, mesh, K, c2w, depth)
     assert res.instance_ignore[7][blob].all() and (res.associated[7].instance[blob] == 0).all()
     assert res.instance_ignore[7].sum() == blob.sum()
 

@@ -132,3 +132,26 @@ def test_coverage_render_fills_the_plane_and_nothing_else():
     right = ray[..., 0] > 0.05
     left = ray[..., 0] < -0.05
     assert (cov[on_plane & right] == 1).mean() > 0.98 and (cov[on_plane & left] == 0).mean() > 0.98
+
+
+def test_seen_vertices_agree_with_camera_visible():
+    rng = np.random.default_rng(0)
+    K = np.array([[50.0, 0.3, 31.5], [0, 48.0, 23.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    c2w[:3, :3] = q * np.sign(np.linalg.det(q))
+    c2w[:3, 3] = [0.2, -0.1, -1.5]
+    uv = rng.uniform([-10, -10], [74, 58], (5000, 2))  # some outside the 64 x 48 image
+    zc = rng.uniform(-0.5, 4.0, 5000)  # some behind the camera
+    pts = (camera.camera_dirs(K, uv) * zc[:, None]) @ c2w[:3, :3].T + c2w[:3, 3]
+    depth = rng.uniform(0.5, 4.0, (48, 64)).astype(np.float32)
+    u, v = np.floor(uv[:, 0] + 0.5).astype(int), np.floor(uv[:, 1] + 0.5).astype(int)
+    ok = (zc > 0) & (u >= 0) & (u < 64) & (v >= 0) & (v < 48)
+    depth.reshape(-1)[(v * 64 + u)[ok][::2]] = zc[ok][::2]  # half of them on the surface
+    depth[:5] = 0.0  # a hole
+    want, want_pix = camera.visible(pts, K, c2w, depth, tol=0.05)
+    idx, pix, z = visibility.seen_vertices(pts, K, c2w, depth, tol=0.05)
+    assert want.sum() > 300
+    np.testing.assert_array_equal(idx, np.flatnonzero(want))
+    np.testing.assert_array_equal(pix, want_pix[want])
+    np.testing.assert_allclose(z, zc[want], rtol=1e-9)

@@ -91,6 +91,7 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
     node_semantic = np.zeros((s, c1), np.int64)
     masks, hits, vis = [], [], []
     q0 = 0
+    cols = visibility.columns(vertices)
     for f in range(n_frames):
         lab = labels[f]
         d = visibility.merged_depth(depth[f], None if rendered_depth is None
@@ -100,7 +101,7 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
                              "must have the same [H, W]")
         d = d[::stride, ::stride]
         Ks = visibility.scaled_intrinsics(K[f], stride)
-        idx, pix, z = visibility.seen_vertices(vertices, Ks, c2w[f], d, tol=tol)
+        idx, pix, z = visibility.seen_vertices(cols, Ks, c2w[f], d, tol=tol)
         render = visibility.coverage_render(segment[idx], pix, z, spacing[idx],
                                             float(Ks[0, 0]), d, tol=tol).reshape(-1)
         inst = lab.instance[::stride, ::stride].reshape(-1).astype(np.int64)

@@ -30,7 +30,8 @@ def mesh_edges(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     e = np.sort(e, axis=1)
     e = e[e[:, 0] != e[:, 1]]
-    key = np.unique(e[:, 0] * num_vertices + e[:, 1])
+    key = np.sort(e[:, 0] * num_vertices + e[:, 1])  # sort + diff: faster than np.unique here
+    key = key[np.r_[True, key[1:] != key[:-1]]]
     return np.stack([key // num_vertices, key % num_vertices], axis=1)
 
 

@@ -122,11 +122,12 @@ def vertex_votes(vertices: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth,
     n1 = int(mask_instance.max(initial=0)) + 1
     order = np.argsort(mask_frame, kind="stable")
     bounds = np.searchsorted(mask_frame[order], np.arange(len(labels) + 1))
+    cols = visibility.columns(vertices)
     for f, lab in enumerate(labels):
         d = visibility.merged_depth(depth[f], None if rendered_depth is None
                                     else rendered_depth[f])[::stride, ::stride]
         Ks = visibility.scaled_intrinsics(K[f], stride)
-        idx, pix, _ = visibility.seen_vertices(vertices, Ks, c2w[f], d, tol=tol)
+        idx, pix, _ = visibility.seen_vertices(cols, Ks, c2w[f], d, tol=tol)
         qs = order[bounds[f]:bounds[f + 1]]
         lut = np.zeros(lab.num_instances + 1, np.int64)
         lut[mask_local[qs]] = mask_instance[qs]

@@ -18,8 +18,6 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from panrecon_jax.data import camera
-
 
 def scaled_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
     """K float64 [3, 3] of the image subsampled as image[::stride, ::stride]."""
@@ -54,12 +52,35 @@ def seen_vertices(vertices: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth: n
                   tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seen vertex ids int64 [n], their flat pixel int64 [n] and camera depth float64 [n] (m).
 
-    vertices: float64 [V, 3] world m; depth: float32 [H, W] m (0 = none, holes pre-filled).
+    The test of `panrecon_jax.data.camera.visible`, written per coordinate because NumPy's
+    matmul with an inner size of 3 is ~5x slower than three multiply-adds on 300k points.
+    vertices: float64 [V, 3] world m (or a `columns` tuple); depth: float32 [H, W] m
+    (0 = none, holes pre-filled).
     """
-    seen, pix = camera.visible(vertices, K, c2w, depth, tol=tol)
-    idx = np.flatnonzero(seen)
-    z = camera.world_to_camera(vertices[idx], c2w)[:, 2]
-    return idx, pix[idx], z
+    x, y, zw = vertices if isinstance(vertices, tuple) else columns(vertices)
+    c2w = np.asarray(c2w, np.float64)
+    K = np.asarray(K, np.float64)
+    R, t = c2w[:3, :3], c2w[:3, 3]
+    h, w = depth.shape
+    z = x * R[0, 2] + y * R[1, 2] + zw * R[2, 2] - float(t @ R[:, 2])
+    idx = np.flatnonzero(z > 1e-6)
+    xs, ys, zs = x[idx], y[idx], zw[idx]
+    z = z[idx]
+    xc = xs * R[0, 0] + ys * R[1, 0] + zs * R[2, 0] - float(t @ R[:, 0])
+    yc = xs * R[0, 1] + ys * R[1, 1] + zs * R[2, 1] - float(t @ R[:, 1])
+    u = np.floor((K[0, 0] * xc + K[0, 1] * yc) / z + K[0, 2] + 0.5).astype(np.int64)
+    v = np.floor((K[1, 0] * xc + K[1, 1] * yc) / z + K[1, 2] + 0.5).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx, z, pix = idx[inside], z[inside], v[inside] * w + u[inside]
+    d = np.asarray(depth, np.float64).reshape(-1)[pix]
+    seen = (d > 0) & (np.abs(z - d) <= tol)
+    return idx[seen], pix[seen], z[seen]
+
+
+def columns(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contiguous float64 x, y, z [V] of vertices [V, 3], reused by `seen_vertices`."""
+    v = np.asarray(vertices, np.float64)
+    return tuple(np.ascontiguousarray(v[:, i]) for i in range(3))
 
 
 def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m: np.ndarray,
