@@ -53,6 +53,22 @@ def test_coarse_to_fine_grid_equals_dense_near_the_surface():
     np.testing.assert_array_equal(np.sign(c2f.values), np.sign(d))  # far values keep the sign
 
 
+def test_refinement_grows_along_a_surface_the_coarse_pass_underrates():
+    def steep(x):  # 30x the distance: the coarse test alone would refine almost nothing
+        return 30.0 * sphere(x)
+
+    spec = gg.grid_spec(NORM, resolution=65, block=8)
+    c2f = gg.evaluate_grid(steep, spec, chunk=8192, margin=1.0)
+    seed_only = gg.evaluate_grid(steep, spec, chunk=8192, margin=1.0, max_grow=0)
+    assert seed_only.cells.sum() < 0.5 * c2f.cells.sum()
+    kw = dict(chunk=8192, min_fragment_frac=0.0)
+    a = gm.mesh_from_grid(c2f, steep, NORM, **kw)
+    b = gm.mesh_from_grid(gg.evaluate_grid(steep, spec, chunk=8192, coarse_to_fine=False),
+                          steep, NORM, **kw)
+    assert a.is_watertight and len(a.faces) == len(b.faces)
+    np.testing.assert_allclose(np.sort(a.vertices, axis=0), np.sort(b.vertices, axis=0), atol=1e-6)
+
+
 def test_two_extractions_trace_the_sdf_once_each_way():
     traces = []
 

@@ -36,7 +36,8 @@ def coverage(pred_inst: np.ndarray, gt_inst: np.ndarray, *,
     g = _ids("gt_inst", gt_inst)
     if gt_valid is not None:
         if np.shape(gt_valid) != np.shape(gt_inst):
-            raise ValueError(f"gt_valid {np.shape(gt_valid)} must match gt_inst {np.shape(gt_inst)}")
+            raise ValueError(f"gt_valid {np.shape(gt_valid)} must match gt_inst "
+                             f"{np.shape(gt_inst)}")
         keep = np.asarray(gt_valid, bool).reshape(-1)
         p, g = p[keep], g[keep]
     gt_ids, g_idx, g_area = np.unique(g, return_inverse=True, return_counts=True)

@@ -49,7 +49,8 @@ def miou_macc(conf: np.ndarray, *, present_only: bool = True) -> dict:
     """
     conf = np.asarray(conf, np.int64)
     if conf.ndim != 2 or conf.shape[0] != conf.shape[1] or conf.shape[0] < 2:
-        raise ValueError(f"confusion matrix must be square [C+1, C+1] with C >= 1, got {conf.shape}")
+        raise ValueError(f"confusion matrix must be square [C+1, C+1] with C >= 1, "
+                         f"got {conf.shape}")
     labelled = conf[1:]  # GT-void pixels excluded from scoring
     tp = np.diag(conf)[1:].astype(np.float64)
     gt_area = labelled.sum(1).astype(np.float64)

@@ -2,13 +2,13 @@
 
 Conventions: the grid lives in normalised coordinates x_n (DESIGN section 3); point
 (i, j, k) sits at `origin + (i, j, k) * voxel`; arrays are indexed [i, j, k] = [x, y, z].
-Cells are grouped in cubic blocks of `block` cells. The SDF is first evaluated at the block
-corners (the coarse grid); a block is refined (every point evaluated) when its corners
-change sign or the smallest |sdf| of its corners is within `margin` block diagonals; other
-points take the value of the nearest coarse point, which has the right sign for marching
-cubes. `sdf_fn(x_n: [M, 3]) -> [M]` (or `sdf_fn(params, x_n)` when `params` is given, so
-that new parameters of the same shapes reuse the compiled query) returns the SDF in
-normalised units.
+Cells are grouped in cubic blocks of `block` (even) cells. The SDF is first evaluated at
+the block centres (the coarse grid); a block is refined (all its (block + 1)^3 points
+evaluated) when |sdf(centre)| is within `margin` half block diagonals, or later when its
+points show a sign change; the points of other blocks take their block's centre value,
+which has the right sign for marching cubes. `sdf_fn(x_n: [M, 3]) -> [M]` (or
+`sdf_fn(params, x_n)` when `params` is given, so that new parameters of the same shapes
+reuse the compiled query) returns the SDF in normalised units.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class SdfGrid:
     num_queries: int  # SDF points evaluated (coarse + fine, padding excluded)
 
 
-def grid_spec(norm: SceneNorm, *, resolution: int, block: int = 8) -> GridSpec:
+def grid_spec(norm: SceneNorm, *, resolution: int, block: int = 4) -> GridSpec:
     """Grid over the SceneNorm box with `resolution` points along its longest axis.
 
     The voxel is isotropic; each axis is rounded up to whole blocks and the grid is
@@ -71,7 +71,8 @@ def grid_spec(norm: SceneNorm, *, resolution: int, block: int = 8) -> GridSpec:
     hi = np.asarray(norm.to_normalized(norm.bounds_max), np.float64)
     extent = hi - lo
     if not np.all(np.isfinite(extent)) or extent.max() <= 0:
-        raise ValueError(f"SceneNorm box is empty or not finite: {norm.bounds_min} .. {norm.bounds_max}")
+        raise ValueError(f"SceneNorm box is empty or not finite: "
+                         f"{norm.bounds_min} .. {norm.bounds_max}")
     voxel = float(extent.max() / (resolution - 1))
     cells = np.maximum(np.ceil(extent / voxel - 1e-6), 1).astype(int)
     nb = -(-cells // block)
@@ -129,19 +130,49 @@ def _flat_index(spec: GridSpec, i: np.ndarray, j: np.ndarray, k: np.ndarray) -> 
     return ((i[:, None, None] * ny + j[None, :, None]) * nz + k[None, None, :]).reshape(-1)
 
 
-def refine_blocks(coarse: np.ndarray, *, block_diag: float, margin: float) -> np.ndarray:
-    """bool [bx, by, bz]: blocks whose corner values [bx+1, by+1, bz+1] may hold the zero level."""
-    bx, by, bz = (s - 1 for s in coarse.shape)
-    corners = np.stack([coarse[dx:dx + bx, dy:dy + by, dz:dz + bz]
-                        for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
-    sign_change = (corners.min(0) <= 0) & (corners.max(0) >= 0)
-    near = np.abs(corners).min(0) <= margin * block_diag
-    return sign_change | near | ~np.isfinite(corners).all(0)
+def _closure_points(blocks: np.ndarray, spec: GridSpec) -> np.ndarray:
+    """bool [nx, ny, nz]: every point of the (block + 1)^3 closures of `blocks` [bx, by, bz]."""
+    b = spec.block
+    nx, ny, nz = spec.shape
+    cells = blocks.repeat(b, 0).repeat(b, 1).repeat(b, 2)
+    pts = np.zeros(spec.shape, bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                pts[dx:nx - 1 + dx, dy:ny - 1 + dy, dz:nz - 1 + dz] |= cells
+    return pts
+
+
+def _block_reduce(values: np.ndarray, block: int, op) -> np.ndarray:
+    """op (np.minimum / np.maximum) over each block's closure: [b*B+1]^3 -> [b]^3."""
+    out = values
+    for axis in range(3):
+        a = np.moveaxis(out, axis, 0)
+        nb = (a.shape[0] - 1) // block
+        inner = op.reduce(a[:-1].reshape(nb, block, *a.shape[1:]), axis=1)
+        out = np.moveaxis(op(inner, a[block::block]), 0, axis)
+    return out
+
+
+def refine_blocks(coarse: np.ndarray, *, half_diag: float, margin: float) -> np.ndarray:
+    """bool [bx, by, bz]: blocks whose centre SDF [bx, by, bz] is within margin half-diagonals.
+
+    For a true SDF a block holds the zero level only if |sdf(centre)| <= half its diagonal;
+    margin > 1 leaves slack for learned SDFs whose gradient norm exceeds 1.
+    """
+    return ~(np.abs(coarse) > margin * half_diag)  # nan -> refine
 
 
 def evaluate_grid(sdf_fn: SdfFn, spec: GridSpec, *, chunk: int, margin: float = 1.5,
-                  coarse_to_fine: bool = True, params: Any = None) -> SdfGrid:
-    """SDF on every point of `spec`: full resolution near the surface, coarse elsewhere."""
+                  coarse_to_fine: bool = True, params: Any = None,
+                  max_grow: int = 16) -> SdfGrid:
+    """SDF on every point of `spec`: full resolution near the surface, coarse elsewhere.
+
+    Coarse = one query at each block centre, its value filling the block. After the fine
+    pass, any coarse block whose closure shows a sign change (the surface leaves the refined
+    region, e.g. where a learned SDF overestimates distance) is refined too, up to
+    `max_grow` rounds, so masked marching cubes sees every crossing of the final values.
+    """
     nx, ny, nz = spec.shape
     b = spec.block
     if not coarse_to_fine:
@@ -151,24 +182,33 @@ def evaluate_grid(sdf_fn: SdfFn, spec: GridSpec, *, chunk: int, margin: float = 
         cells[:-1, :-1, :-1] = True
         return SdfGrid(spec, values.reshape(spec.shape), np.ones(spec.shape, bool), cells,
                        len(flat))
-    ci, cj, ck = (np.arange(0, n, b) for n in spec.shape)
-    coarse_flat = _flat_index(spec, ci, cj, ck)
-    coarse = query_points(sdf_fn, spec, coarse_flat, chunk=chunk, params=params)
-    coarse = coarse.reshape(len(ci), len(cj), len(ck))
-    active = refine_blocks(coarse, block_diag=math.sqrt(3) * b * spec.voxel, margin=margin)
-
+    if b % 2:
+        raise ValueError(f"coarse-to-fine needs an even geometry.block (block centres on the "
+                         f"grid), got {b}")
+    nb = spec.blocks
+    ci, cj, ck = (b // 2 + b * np.arange(n) for n in nb)
+    coarse = query_points(sdf_fn, spec, _flat_index(spec, ci, cj, ck), chunk=chunk,
+                          params=params).reshape(nb)
+    num_queries = coarse.size
+    active = refine_blocks(coarse, half_diag=math.sqrt(3) * b / 2 * spec.voxel, margin=margin)
+    oi, oj, ok = (np.minimum(np.arange(n) // b, m - 1) for n, m in zip(spec.shape, nb))
+    values = coarse[oi[:, None, None], oj[None, :, None], ok[None, None, :]]
+    fine = np.zeros(spec.shape, bool)
+    new = active
+    for round_ in range(max_grow + 1):
+        todo = _closure_points(new, spec) & ~fine
+        flat = np.flatnonzero(todo).astype(np.int32)
+        values.reshape(-1)[flat] = query_points(sdf_fn, spec, flat, chunk=chunk, params=params)
+        fine |= todo
+        num_queries += len(flat)
+        if round_ == max_grow:
+            break
+        lo = _block_reduce(values, b, np.minimum)
+        hi = _block_reduce(values, b, np.maximum)
+        new = (lo <= 0) & (hi >= 0) & (lo < hi) & ~active
+        if not new.any():
+            break
+        active = active | new
     cells = np.zeros(spec.shape, bool)
     cells[:-1, :-1, :-1] = active.repeat(b, 0).repeat(b, 1).repeat(b, 2)
-    fine = np.zeros(spec.shape, bool)
-    core = cells[:-1, :-1, :-1]
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                fine[dx:nx - 1 + dx, dy:ny - 1 + dy, dz:nz - 1 + dz] |= core
-    # far points: the nearest coarse value (ties to the lower corner)
-    ri, rj, rk = ((np.arange(n) + (b - 1) // 2) // b for n in spec.shape)
-    values = coarse[ri[:, None, None], rj[None, :, None], rk[None, None, :]]
-    fine_flat = np.flatnonzero(fine).astype(np.int32)
-    values.reshape(-1)[fine_flat] = query_points(sdf_fn, spec, fine_flat, chunk=chunk,
-                                                 params=params)
-    return SdfGrid(spec, values, fine, cells, len(coarse_flat) + len(fine_flat))
+    return SdfGrid(spec, values, fine, cells, num_queries)

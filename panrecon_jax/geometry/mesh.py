@@ -20,7 +20,7 @@ from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
 from panrecon_jax.data.scene import SceneNorm
-from panrecon_jax.geometry.grid import SdfFn, evaluate_grid, grid_spec
+from panrecon_jax.geometry.grid import SdfFn, SdfGrid, evaluate_grid, grid_spec
 from panrecon_jax.workdir import atomic_path
 
 _GRADIENTS: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
@@ -57,8 +57,9 @@ def sdf_gradient(sdf_fn: SdfFn, x_n: np.ndarray, *, chunk: int, params: Any = No
     return np.concatenate([np.asarray(o) for o in outs])[:len(x_n)]
 
 
-def fragment_keep_mask(faces: np.ndarray, num_vertices: int, *, min_fragment_frac: float) -> np.ndarray:
-    """bool [F]: faces of connected pieces with at least min_fragment_frac of the largest's faces."""
+def fragment_keep_mask(faces: np.ndarray, num_vertices: int, *,
+                       min_fragment_frac: float) -> np.ndarray:
+    """bool [F]: faces of pieces with >= min_fragment_frac of the largest piece's faces."""
     if len(faces) == 0 or min_fragment_frac <= 0:
         return np.ones(len(faces), bool)
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
@@ -71,7 +72,7 @@ def fragment_keep_mask(faces: np.ndarray, num_vertices: int, *, min_fragment_fra
 
 
 def extract_mesh(sdf_fn: SdfFn, norm: SceneNorm, *, resolution: int, chunk: int,
-                 min_fragment_frac: float, block: int = 8, margin: float = 1.5,
+                 min_fragment_frac: float, block: int = 4, margin: float = 1.5,
                  params: Any = None, coarse_to_fine: bool = True) -> trimesh.Trimesh:
     """Zero level of `sdf_fn` over the scene box as a world-frame Trimesh with outward normals.
 
@@ -82,10 +83,18 @@ def extract_mesh(sdf_fn: SdfFn, norm: SceneNorm, *, resolution: int, chunk: int,
     spec = grid_spec(norm, resolution=resolution, block=block)
     grid = evaluate_grid(sdf_fn, spec, chunk=chunk, margin=margin,
                          coarse_to_fine=coarse_to_fine, params=params)
-    vals = grid.values
+    return mesh_from_grid(grid, sdf_fn, norm, chunk=chunk, min_fragment_frac=min_fragment_frac,
+                          params=params)
+
+
+def mesh_from_grid(grid: SdfGrid, sdf_fn: SdfFn, norm: SceneNorm, *, chunk: int,
+                   min_fragment_frac: float, params: Any = None) -> trimesh.Trimesh:
+    """Marching cubes on the refined cells of `grid`, fragment removal, SDF-gradient normals."""
+    spec, vals = grid.spec, grid.values
     if not (np.nanmin(vals) < 0 < np.nanmax(vals)):
         raise ValueError(f"SDF has no zero crossing on the {spec.shape} grid "
                          f"(range {np.nanmin(vals):.3g}..{np.nanmax(vals):.3g}); nothing to mesh")
+    # skimage's "descent" winds the faces so that their normals point to increasing values
     verts, faces, _, _ = marching_cubes(
         vals, level=0.0, spacing=(spec.voxel,) * 3, gradient_direction="descent",
         mask=grid.cells, allow_degenerate=False)
@@ -99,7 +108,7 @@ def extract_mesh(sdf_fn: SdfFn, norm: SceneNorm, *, resolution: int, chunk: int,
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     ok = np.isfinite(length[:, 0]) & (length[:, 0] > 1e-12)
     mesh = trimesh.Trimesh(vertices=norm.to_world(verts_n), faces=faces, process=False)
-    if not ok.all():  # fall back to face-winding normals ("descent" winds faces outward)
+    if not ok.all():  # fall back to the face-winding normals
         normals[~ok] = mesh.vertex_normals[~ok]
         length[~ok] = 1.0
     mesh.vertex_normals = normals / length

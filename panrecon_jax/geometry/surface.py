@@ -71,7 +71,8 @@ def trace_surface(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, *, near, f
     origins = jnp.asarray(origins, jnp.float32)
     dirs = jnp.asarray(dirs, jnp.float32)
     if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
-        raise ValueError(f"origins and dirs must both be [R, 3], got {origins.shape} and {dirs.shape}")
+        raise ValueError(f"origins and dirs must both be [R, 3], got {origins.shape} and "
+                         f"{dirs.shape}")
     r = origins.shape[0]
     near = jnp.broadcast_to(jnp.asarray(near, jnp.float32), (r,))
     far = jnp.broadcast_to(jnp.asarray(far, jnp.float32), (r,))
