@@ -149,8 +149,8 @@ def get_config() -> ml_collections.ConfigDict:
     g.mesh_resolution = 256  # marching-cubes grid along the longest axis
     g.chunk = 65536  # points per SDF query chunk (fixed, no recompiles)
     g.min_fragment_frac = 0.01  # drop connected pieces with fewer faces than this share
-    g.block = 8  # cells per coarse block edge of the coarse-to-fine grid (ours)
-    g.coarse_margin = 1.5  # refine blocks with |sdf| within this many block diagonals (ours)
+    g.block = 4  # cells per coarse block edge (even) of the coarse-to-fine grid (ours)
+    g.coarse_margin = 1.5  # refine blocks with |sdf(centre)| <= this many half diagonals (ours)
 
     # ---------------- association ----------------
     c.association = a = ml_collections.ConfigDict()
