@@ -9,7 +9,7 @@ from conftest import REPO
 from panrecon_jax.config import load_config
 from panrecon_jax.data import camera, raycast
 from panrecon_jax.data import primitives as prim
-from panrecon_jax.data import synthetic, synthetic_room
+from panrecon_jax.data import synthetic, synthetic_room, synthetic_street
 from panrecon_jax.data.classes import ClassRegistry
 
 ROOM_FRAMES, H, W = 12, 60, 80
@@ -28,15 +28,30 @@ def room():
     return synthetic.make_synthetic_scene(_config())
 
 
-def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray, k: int = 16):
-    """(distance [M], nearest face [M]) from points to the mesh, over the k faces whose
-    centroids are nearest (an upper bound on the exact distance, so a pass is genuine)."""
-    _, faces = cKDTree(mesh.triangles_center).query(points, k=k)
-    rep = np.repeat(points, k, axis=0)
-    closest = trimesh.triangles.closest_point(mesh.triangles[faces.reshape(-1)], rep)
-    d = np.linalg.norm(closest - rep, axis=1).reshape(-1, k)
-    best = d.argmin(1)
-    return d[np.arange(len(points)), best], faces[np.arange(len(points)), best]
+def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray, k: int = 32):
+    """Exact (distance [M], nearest face [M]) from points to the mesh.
+
+    The k faces with the nearest centroids are searched first; where a face outside them
+    could still be closer (centroid distance minus the largest centroid-vertex radius), all
+    faces within reach are searched."""
+    tri = mesh.triangles
+    centers = tri.mean(axis=1)
+    reach = np.linalg.norm(tri - centers[:, None], axis=-1).max()
+    tree = cKDTree(centers)
+    cdist, faces = tree.query(points, k=k)
+
+    def closest(pts, cand):
+        rep = np.repeat(pts, cand.shape[1], axis=0)
+        cp = trimesh.triangles.closest_point(tri[cand.reshape(-1)], rep)
+        d = np.linalg.norm(cp - rep, axis=1).reshape(cand.shape)
+        best = d.argmin(1)
+        return d[np.arange(len(pts)), best], cand[np.arange(len(pts)), best]
+
+    dist, face = closest(points, faces)
+    for i in np.flatnonzero(dist > cdist[:, -1] - reach):
+        cand = np.asarray(tree.query_ball_point(points[i], dist[i] + reach))[None]
+        dist[i], face[i] = (a[0] for a in closest(points[i:i + 1], cand))
+    return dist, face
 
 
 def sample_pixels(scene, frames, per_frame, seed=0):
@@ -173,3 +188,75 @@ def test_unknown_source_is_an_error_naming_it():
     config.data.source = "scannet"
     with pytest.raises(ValueError, match="scannet"):
         synthetic.make_synthetic_scene(config)
+
+
+# ---- street ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def street():
+    return synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=10))
+
+
+def test_street_class_list_matches_the_config():
+    config = load_config(str(REPO / "configs/synthetic_street.py"))
+    assert (ClassRegistry.from_specs(synthetic_street.STREET_CLASSES).names
+            == ClassRegistry.from_specs(config.data.classes).names)
+
+
+def test_street_content_and_drive(street):
+    mesh = street.gt_mesh
+    sem, inst = mesh.vertex_attributes["semantic"], mesh.vertex_attributes["instance"]
+    assert street.outdoor
+    assert len(np.unique(inst[inst > 0])) >= 25
+    things = [street.classes.id_of(n) for n in ("car", "pole", "person", "bicycle")]
+    assert set(things) <= set(np.unique(sem[inst > 0]).tolist())
+    assert set(range(1, 5)) <= set(np.unique(street.semantic).tolist())  # all stuff is seen
+    assert len(np.unique(street.instance)) - 1 >= 15
+    eye = street.c2w[:, :3, 3]
+    assert np.ptp(eye[:, 0]) == pytest.approx(100.0, abs=1.0)
+    assert np.abs(eye[:, 2] - 1.6).max() < 0.1
+    d = street.depth[street.depth > 0]
+    assert d.max() <= synthetic_street.MAX_DEPTH_M and (street.depth > 0).mean() > 0.6
+
+
+def test_street_depth_backprojects_onto_gt_mesh_within_1mm(street):
+    pts, where = sample_pixels(street, range(street.num_frames), 150, seed=2)
+    dist, face = mesh_distance(street.gt_mesh, pts)
+    assert dist.max() < 1e-3, f"{(dist >= 1e-3).sum()} points off the mesh, max {dist.max()}"
+    f, v, u = where.T
+    vert = street.gt_mesh.faces[face, 0]
+    assert (street.gt_mesh.vertex_attributes["instance"][vert] == street.instance[f, v, u]
+            ).mean() > 0.99
+
+
+def test_street_same_class_instances_close(street):
+    mesh = street.gt_mesh
+    sem, inst = mesh.vertex_attributes["semantic"], mesh.vertex_attributes["instance"]
+    for name, gap in (("car", 1.0), ("bicycle", 0.2), ("person", 0.05)):
+        ids = np.unique(inst[sem == street.classes.id_of(name)])
+        trees = {a: cKDTree(mesh.vertices[inst == a]) for a in ids}
+        best = min(trees[a].query(mesh.vertices[inst == b])[0].min()
+                   for a in ids for b in ids if a < b)
+        assert best < gap, f"no two {name} instances within {gap} m ({best:.2f} m)"
+
+
+def test_lidar_depth_is_a_sparse_subset_of_dense_depth(street):
+    lidar = synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=10,
+                                                   street_depth="lidar"))
+    valid = lidar.depth > 0
+    np.testing.assert_array_equal(lidar.depth[valid], street.depth[valid])
+    np.testing.assert_array_equal(lidar.semantic, street.semantic)
+    # at 80 x 60 a pixel spans ~1 deg, wider than the beam spacing, so the ring band is dense
+    assert valid.mean() < 0.6 * (street.depth > 0).mean()
+    # at the default 320 x 240, 80 deg: 5-10% of pixels carry a return, in ring-like rows
+    K = raycast.intrinsics_from_fov(240, 320, 80.0)
+    mask = raycast.lidar_mask(K, lidar.c2w[0], 240, 320,
+                              elevations_deg=synthetic_street.LIDAR_ELEVATIONS_DEG,
+                              azimuth_step_deg=synthetic_street.LIDAR_AZIMUTH_STEP_DEG)
+    assert 0.05 <= mask.mean() <= 0.10
+    assert not mask[:90].any()  # nothing far above the horizon (top ring is +2 deg)
+
+
+def test_bad_street_depth_mode_is_an_error_naming_the_field():
+    with pytest.raises(ValueError, match="street_depth"):
+        synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=2,
+                                               street_depth="radar"))

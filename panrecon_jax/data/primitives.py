@@ -24,7 +24,7 @@ KINDS = ("box", "cylinder", "sphere", "quad")
 BOX, CYLINDER, SPHERE, QUAD = range(4)
 TEXTURES = ("solid", "checker", "stripes", "noise")
 SOLID, CHECKER, STRIPES, NOISE = range(4)
-CHORD_TOL_M = 3e-4  # max distance between a curved surface and its inscribed mesh
+CHORD_TOL_M = 5e-4  # max distance between a curved surface and its inscribed mesh
 T_MIN = 1e-4  # hits closer than this along the ray are ignored (metres of z-depth)
 
 
@@ -244,20 +244,66 @@ def _grid_quad(sx: float, sy: float, max_edge: float) -> tuple[np.ndarray, np.nd
     return verts, faces
 
 
+def _grid_box(size: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Six face grids (faces share no vertices), edges <= max_edge."""
+    verts, faces, n = [], [], 0
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        gv, gf = _grid_quad(size[u], size[v], max_edge)
+        for sign in (-1.0, 1.0):
+            p = np.zeros_like(gv)
+            p[:, u], p[:, v], p[:, axis] = gv[:, 0], gv[:, 1], sign * size[axis]
+            # keep the winding outward: flip when (u, v, axis) is a left-handed frame
+            flip = (sign > 0) != ((axis - u) % 3 == 2)
+            verts.append(p)
+            faces.append((gf[:, ::-1] if flip else gf) + n)
+            n += len(p)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+def _grid_cylinder(r: float, h: float, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Inscribed prism: side grid of sections x rings, caps as concentric rings."""
+    sections = _cylinder_sections(r)
+    sections = max(sections, int(np.ceil(2 * np.pi * r / max_edge)))
+    ang = np.linspace(0, 2 * np.pi, sections, endpoint=False)
+    circle = np.stack([np.cos(ang), np.sin(ang)], 1)
+    nz = max(1, int(np.ceil(2 * h / max_edge)))
+    z = np.linspace(-h, h, nz + 1)
+    side = np.concatenate([np.c_[r * circle, np.full(sections, zz)] for zz in z])
+    k = np.arange(sections)
+    a = (k[None, :] + sections * np.arange(nz)[:, None]).ravel()
+    b = (((k + 1) % sections)[None, :] + sections * np.arange(nz)[:, None]).ravel()
+    faces = [np.stack([a, b, b + sections], 1), np.stack([a, b + sections, a + sections], 1)]
+    verts, n = [side], len(side)
+    nr = max(1, int(np.ceil(r / max_edge)))
+    for sign in (-1.0, 1.0):
+        radii = r * np.arange(1, nr + 1) / nr
+        ring = np.concatenate([[[0.0, 0.0, sign * h]]] +
+                              [np.c_[rr * circle, np.full(sections, sign * h)] for rr in radii])
+        i0 = 1 + sections * np.arange(nr)[:, None]  # first vertex of each ring
+        cur, nxt = (i0 + k).ravel(), (i0 + (k + 1) % sections).ravel()
+        fan = np.stack([np.zeros(sections, int), k + 1, (k + 1) % sections + 1], 1)
+        quads = [np.stack([cur[:-sections], nxt[sections:], nxt[:-sections]], 1),
+                 np.stack([cur[:-sections], cur[sections:], nxt[sections:]], 1)] if nr > 1 else []
+        cap = np.concatenate([fan, *quads])
+        faces.append((cap if sign > 0 else cap[:, ::-1]) + n)
+        verts.append(ring)
+        n += len(ring)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
 def part_mesh(kind: int, size: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
     """Local-frame (vertices float [V, 3], faces int [F, 3]) of one canonical part."""
     sx, sy, sz = (float(v) for v in size)
     if kind == QUAD:
         return _grid_quad(sx, sy, max_edge)
     if kind == BOX:
-        m = trimesh.creation.box(extents=(2 * sx, 2 * sy, 2 * sz))
-    elif kind == CYLINDER:
-        m = trimesh.creation.cylinder(radius=sx, height=2 * sz, sections=_cylinder_sections(sx))
-    else:
-        m = _icosphere_for(sx)
+        return _grid_box(np.array([sx, sy, sz]), max_edge)
+    if kind == CYLINDER:
+        return _grid_cylinder(sx, sz, max_edge)
+    m = _icosphere_for(sx)
     v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge, max_iter=12)
-    if kind == SPHERE:  # keep the inscribed property: new midpoints back onto the sphere
-        v = v / np.linalg.norm(v, axis=1, keepdims=True) * sx
+    v = v / np.linalg.norm(v, axis=1, keepdims=True) * sx  # new midpoints back on the sphere
     return np.asarray(v), np.asarray(f)
 
 

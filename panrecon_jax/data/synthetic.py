@@ -14,10 +14,12 @@ import numpy as np
 from panrecon_jax.data.classes import instance_palette
 from panrecon_jax.data.scene import Scene
 from panrecon_jax.data.synthetic_room import ROOM_CLASSES, make_room
+from panrecon_jax.data.synthetic_street import STREET_CLASSES, make_street
 
 SOURCES = ("synthetic_room", "synthetic_street")
 
-__all__ = ["ROOM_CLASSES", "SOURCES", "make_room", "make_synthetic_scene", "preview"]
+__all__ = ["ROOM_CLASSES", "SOURCES", "STREET_CLASSES", "make_room", "make_street",
+           "make_synthetic_scene", "preview"]
 
 
 def make_synthetic_scene(config) -> Scene:
@@ -26,13 +28,13 @@ def make_synthetic_scene(config) -> Scene:
     if source == "synthetic_room":
         return make_room(config.data.synthetic, seed=int(config.seed))
     if source == "synthetic_street":
-        raise NotImplementedError("data.source='synthetic_street' is not available yet")
+        return make_street(config.data.synthetic, seed=int(config.seed))
     raise ValueError(f"data.source={source!r} is not a synthetic scene; expected one of {SOURCES}")
 
 
 def _depth_colors(depth: np.ndarray, max_depth: float) -> np.ndarray:
-    """uint8 [H, W, 3]: near = yellow, far = blue, no depth = black."""
-    x = np.clip(depth / max(max_depth, 1e-6), 0.0, 1.0)[..., None]
+    """uint8 [H, W, 3]: near = yellow, far = blue (square-root scale), no depth = black."""
+    x = np.sqrt(np.clip(depth / max(max_depth, 1e-6), 0.0, 1.0))[..., None]
     rgb = np.array([250, 230, 40]) * (1 - x) + np.array([40, 50, 150]) * x
     return np.where(depth[..., None] > 0, rgb, 0).astype(np.uint8)
 

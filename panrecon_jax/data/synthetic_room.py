@@ -9,13 +9,12 @@ stacked and under the table) and jittered in position, pose and colour by the se
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from panrecon_jax.data import primitives as prim
 from panrecon_jax.data import raycast
 from panrecon_jax.data.classes import ClassRegistry
+from panrecon_jax.data.layout import Builder, Look
 from panrecon_jax.data.scene import Scene
 
 # The generator's own class list: the same names and order as configs/base.py ROOM_CLASSES.
@@ -38,49 +37,8 @@ CAMERA_CLEARANCE_M = 0.25  # no camera within this of any part's bounding box
 BASE_EDGE_M = 0.2  # GT mesh edge length before `mesh_subdivisions` halvings
 
 
-@dataclasses.dataclass(frozen=True)
-class Look:
-    """A procedural appearance shared by all parts of one object (or by look-alike objects)."""
-
-    texture: int
-    color_a: tuple
-    color_b: tuple
-    scale: float
-    seed: int = 0
-
-
-class _Builder:
-    """Collects parts, placing object-frame shapes by (x, y, yaw) and numbering instances."""
-
-    def __init__(self, classes: ClassRegistry, rng: np.random.Generator):
-        self.classes, self.rng, self.parts, self.next_instance = classes, rng, [], 1
-
-    def look(self, texture, a, b, scale, *, jitter=0.04) -> Look:
-        j = lambda c: tuple(np.clip(np.asarray(c) + self.rng.uniform(-jitter, jitter, 3),  # noqa
-                                    0, 1))
-        return Look(texture, j(a), j(b), scale, int(self.rng.integers(1 << 30)))
-
-    def new_object(self, name: str) -> tuple[int, int]:
-        sem = self.classes.id_of(name)
-        if sem == 0:
-            raise ValueError(f"room generator: class {name!r} missing from ROOM_CLASSES")
-        if self.classes.classes[sem - 1].thing:
-            self.next_instance += 1
-            return sem, self.next_instance - 1
-        return sem, 0
-
-    def add(self, kind, center, size, look: Look, labels, *, pose=(0.0, 0.0, 0.0), R=None):
-        x, y, yaw = pose
-        Ry = prim.yaw_matrix(yaw)
-        self.parts.append(prim.Part(
-            kind=kind, center=tuple(np.array([x, y, 0.0]) + Ry @ np.asarray(center, float)),
-            size=tuple(size), R=Ry @ (np.eye(3) if R is None else R), semantic=labels[0],
-            instance=labels[1], texture=look.texture, color_a=look.color_a,
-            color_b=look.color_b, tex_scale=look.scale, tex_seed=look.seed))
-
-
 # ---- furniture, in object frames -----------------------------------------------------------
-def _chair(b: _Builder, pose, look: Look, metal: Look):
+def _chair(b: Builder, pose, look: Look, metal: Look):
     lab = b.new_object("chair")
     b.add(prim.BOX, (0, 0, 0.44), (0.22, 0.22, 0.025), look, lab, pose=pose)
     b.add(prim.BOX, (0, -0.2, 0.6925), (0.22, 0.02, 0.2275), look, lab, pose=pose)
@@ -89,7 +47,7 @@ def _chair(b: _Builder, pose, look: Look, metal: Look):
             b.add(prim.CYLINDER, (sx, sy, 0.2075), (0.018, 0.018, 0.2075), metal, lab, pose=pose)
 
 
-def _table(b: _Builder, pose, look: Look, *, half=(0.6, 0.4), height=0.77, round_legs=False):
+def _table(b: Builder, pose, look: Look, *, half=(0.6, 0.4), height=0.77, round_legs=False):
     lab = b.new_object("table")
     hx, hy = half
     b.add(prim.BOX, (0, 0, height - 0.02), (hx, hy, 0.02), look, lab, pose=pose)
@@ -103,7 +61,7 @@ def _table(b: _Builder, pose, look: Look, *, half=(0.6, 0.4), height=0.77, round
                 b.add(prim.BOX, c, (0.03, 0.03, leg_h), look, lab, pose=pose)
 
 
-def _sofa(b: _Builder, pose, look: Look):
+def _sofa(b: Builder, pose, look: Look):
     lab = b.new_object("sofa")
     b.add(prim.BOX, (0, 0.08, 0.22), (1.0, 0.37, 0.22), look, lab, pose=pose)
     b.add(prim.BOX, (0, -0.37, 0.425), (1.0, 0.08, 0.425), look, lab, pose=pose)
@@ -111,14 +69,14 @@ def _sofa(b: _Builder, pose, look: Look):
         b.add(prim.BOX, (sx, 0, 0.31), (0.09, 0.45, 0.31), look, lab, pose=pose)
 
 
-def _cabinet(b: _Builder, pose, look: Look, handle: Look):
+def _cabinet(b: Builder, pose, look: Look, handle: Look):
     lab = b.new_object("cabinet")
     b.add(prim.BOX, (0, 0, 0.9), (0.3, 0.22, 0.9), look, lab, pose=pose)
     for sx in (-0.05, 0.05):
         b.add(prim.BOX, (sx, 0.235, 1.0), (0.015, 0.015, 0.12), handle, lab, pose=pose)
 
 
-def _bed(b: _Builder, pose, wood: Look, cover: Look, pillow: Look):
+def _bed(b: Builder, pose, wood: Look, cover: Look, pillow: Look):
     lab = b.new_object("bed")
     b.add(prim.BOX, (-0.03, 0, 0.15), (0.97, 0.75, 0.15), wood, lab, pose=pose)
     b.add(prim.BOX, (-0.05, 0, 0.4), (0.93, 0.72, 0.1), cover, lab, pose=pose)
@@ -126,7 +84,7 @@ def _bed(b: _Builder, pose, wood: Look, cover: Look, pillow: Look):
     b.add(prim.BOX, (0.72, 0, 0.56), (0.17, 0.45, 0.06), pillow, lab, pose=pose)
 
 
-def _lamp(b: _Builder, pose, z0: float, height: float, shade_r: float, metal: Look, shade: Look):
+def _lamp(b: Builder, pose, z0: float, height: float, shade_r: float, metal: Look, shade: Look):
     lab = b.new_object("lamp")
     shade_h = 0.2 * height
     pole_h = height - shade_h - 0.02
@@ -137,21 +95,21 @@ def _lamp(b: _Builder, pose, z0: float, height: float, shade_r: float, metal: Lo
           lab, pose=pose)
 
 
-def _plant(b: _Builder, pose, pot: Look, leaves: Look, *, crown_r=0.3):
+def _plant(b: Builder, pose, pot: Look, leaves: Look, *, crown_r=0.3):
     lab = b.new_object("plant")
     b.add(prim.CYLINDER, (0, 0, 0.15), (0.16, 0, 0.15), pot, lab, pose=pose)
     b.add(prim.SPHERE, (0, 0, 0.3 + crown_r), (crown_r, crown_r, crown_r), leaves, lab,
           pose=pose)
 
 
-def _box(b: _Builder, pose, z0: float, half, look: Look):
+def _box(b: Builder, pose, z0: float, half, look: Look):
     lab = b.new_object("box")
     b.add(prim.BOX, (0, 0, z0 + half[2]), half, look, lab, pose=pose)
 
 
 def room_parts(classes: ClassRegistry, rng: np.random.Generator) -> list[prim.Part]:
     """All parts of the room (stuff shell and furniture), jittered by `rng`."""
-    b = _Builder(classes, rng)
+    b = Builder(classes, rng)
     X, Y, Z = ROOM_SIZE
     jit = lambda s=0.06: rng.uniform(-s, s)  # noqa: E731
     # Stuff: the shell as four walls, floor and ceiling (quads, seen from inside).
