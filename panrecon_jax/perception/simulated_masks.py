@@ -54,11 +54,11 @@ PRESETS = {
     "easy": dict(stuff_miss=0.05, min_region=0.002, miss_base=0.02, miss_small=0.15,
                  miss_border=0.05, confusion=0.03, boundary_px=1.0, jagged=0.1,
                  over_seg=0.02, under_seg=0.05, false_pos=0.1, score_noise=0.3),
-    "realistic": dict(stuff_miss=0.25, min_region=0.005, miss_base=0.10, miss_small=0.45,
-                      miss_border=0.15, confusion=0.12, boundary_px=3.0, jagged=0.3,
+    "realistic": dict(stuff_miss=0.2, min_region=0.005, miss_base=0.08, miss_small=0.45,
+                      miss_border=0.15, confusion=0.06, boundary_px=2.5, jagged=0.3,
                       over_seg=0.08, under_seg=0.25, false_pos=0.6, score_noise=0.6),
-    "hard": dict(stuff_miss=0.45, min_region=0.01, miss_base=0.2, miss_small=0.6,
-                 miss_border=0.25, confusion=0.25, boundary_px=5.0, jagged=0.5,
+    "hard": dict(stuff_miss=0.4, min_region=0.01, miss_base=0.15, miss_small=0.6,
+                 miss_border=0.25, confusion=0.18, boundary_px=4.0, jagged=0.5,
                  over_seg=0.15, under_seg=0.4, false_pos=1.5, score_noise=0.9),
 }
 KNOBS = tuple(PRESETS["realistic"])
