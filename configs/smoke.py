@@ -36,6 +36,7 @@ def get_config():
     c.train.log_every = 10
     c.train.ckpt_every = 20
     c.geometry.mesh_resolution = 48
+    c.geometry.chunk = 8192  # a 48^3 grid needs few points; less padding per query
     c.eval.mesh_samples = 5000
     c.export.path_frames = 2
     return c
