@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import REDKITCHEN
 from panrecon_jax.evaluation.labels3d import mesh_label_metrics
 from panrecon_jax.evaluation.mesh import mesh_metrics, observed_mask
 
@@ -99,3 +100,18 @@ def test_mesh_labels_max_distance_turns_far_vertices_into_misses():
     with pytest.raises(ValueError, match="vertex_attributes lacks"):
         mesh_label_metrics(pred, sem[top], inst[top], trimesh.creation.icosphere(1),
                            num_classes=2, thing_mask=THING)
+
+
+@pytest.mark.skipif(not REDKITCHEN.is_dir(), reason="redkitchen-50 absent")
+def test_real_frame_sees_its_own_depth_points_but_not_points_behind_them():
+    from panrecon_jax.data import camera
+    from panrecon_jax.data.sevenscenes import load_sevenscenes
+
+    scene = load_sevenscenes(REDKITCHEN, max_frames=2)
+    depth = np.asarray(scene.depth[0], np.float32)
+    pts = camera.backproject(depth, scene.K[0], scene.c2w[0], stride=8)
+    kw = dict(K=scene.K[:1], c2w=scene.c2w[:1], depth=depth[None], margin_m=0.05)
+    assert len(pts) > 1000 and observed_mask(pts, **kw).all()
+    eye = scene.c2w[0, :3, 3]
+    ray = (pts - eye) / np.linalg.norm(pts - eye, axis=1, keepdims=True)
+    assert not observed_mask(pts + 0.2 * ray, **kw).any()  # 20 cm behind the observed surface
