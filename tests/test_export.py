@@ -334,7 +334,7 @@ def test_report_has_numbers_tables_and_existing_figures(tmp_path):
     assert len(links) == 2
     for link in links:
         assert (path.parent / link).is_file() and link.startswith("figures/")
-    saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    saved = json.loads((tmp_path / "eval" / "report_data.json").read_text())
     assert saved["protocol"] == "authors" and saved["metrics"]["mesh"]["mcov"] is None
     assert saved["timings"]["stage1"] == 300.0
 

@@ -1,4 +1,4 @@
-"""The run's eval/report.md and eval/metrics.json: paper-style tables, stage times, figures.
+"""The run's eval/report.md and eval/report_data.json: paper-style tables, stage times, figures.
 
 Metric keys (case-insensitive; nested dicts allowed: 'a': {'b': x} is tried as a_b, then b):
   fractions in [0, 1], shown as percent with 2 decimals:
@@ -8,7 +8,7 @@ Metric keys (case-insensitive; nested dicts allowed: 'a': {'b': x} is tried as a
     or _cm (e.g. acc_m, chamfer_l1_cm).
 So the dicts of panrecon_jax.evaluation can be passed as they are, merged or nested. Other
 scalars are shown as given in an "Other metrics" table; arrays and strings are left out of
-the page (metrics.json keeps everything); any `per_class` mapping ({class id or name:
+the page (report_data.json keeps everything); any `per_class` mapping ({class id or name:
 {metric: value}}) becomes a per-class table.
 """
 
@@ -236,7 +236,9 @@ def write_report(workdir: str | os.PathLike, metrics: Mapping[str, Any],
                  figures: Mapping[str, str | os.PathLike] | None = None,
                  classes: ClassRegistry | None = None,
                  title: str = "panrecon_jax report") -> Path:
-    """Write eval/report.md (and eval/metrics.json with the raw numbers); return the md path.
+    """Write eval/report.md (and eval/report_data.json with the raw numbers); return the md path.
+
+    eval/metrics.json (the flat headline keys) belongs to the pipeline's eval stage.
 
     metrics: see the module docstring; timings: {stage: seconds}; protocol: the PQ^s protocol
     used ('panoptic_lifting' or 'authors'); figures: {caption: PNG path} linked from the page;
@@ -276,7 +278,7 @@ def write_report(workdir: str | os.PathLike, metrics: Mapping[str, Any],
                 raise FileNotFoundError(f"figure {caption!r}: {path} does not exist")
             link = Path(os.path.relpath(path.resolve(), eval_dir.resolve())).as_posix()
             lines += [f"**{caption}**", "", f"![{caption}]({link})", ""]
-    write_json(eval_dir / "metrics.json", _json_safe(
+    write_json(eval_dir / "report_data.json", _json_safe(
         {"protocol": protocol, "metrics": metrics, "timings": timings}))
     path = eval_dir / "report.md"
     write_bytes(path, "\n".join(lines).encode())

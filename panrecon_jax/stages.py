@@ -1,0 +1,251 @@
+"""The pipeline's six stages as functions of a `pipeline.Run` (thin: each calls its package).
+
+Each writes its outputs under the run's workdir; `pipeline.run` writes the stage marker
+after the function returns, so a stage killed halfway is re-run (and resumes inside, where
+its package supports it: perception per frame, training from the last checkpoint).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from panrecon_jax import workdir as wd
+
+
+def _train_scene(r):
+    return r.scene.select(r.split[0])
+
+
+def _test_scene(r):
+    return r.scene.select(r.split[1])
+
+
+def _depth_stack(scene) -> np.ndarray:
+    return np.asarray(scene.depth[:], np.float32)
+
+
+# ---- perception -------------------------------------------------------------------------
+def run_perception(r) -> None:
+    """Per-frame masks, semantic maps and PCA features of the training frames."""
+    from panrecon_jax.perception.stage import run_perception as perceive
+
+    done = perceive(_train_scene(r), r.config, r.dir)
+    r.log(f"  {len(done['frames'])} frames labelled -> {r.path('perception')}")
+
+
+# ---- stage 1 ----------------------------------------------------------------------------
+def _mesh_of(r, params) -> "trimesh.Trimesh":  # noqa: F821
+    from panrecon_jax.field.model import FieldSpec
+    from panrecon_jax.geometry.mesh import extract_mesh
+
+    g = r.config.geometry
+    spec = FieldSpec.from_config(r.config.field)
+    return extract_mesh(_sdf_fn(spec), r.norm, resolution=int(g.mesh_resolution),
+                        chunk=int(g.chunk), min_fragment_frac=float(g.min_fragment_frac),
+                        params=params)
+
+
+@functools.lru_cache(maxsize=4)
+def _sdf_fn(spec):
+    """sdf(params, x_n) with the spec bound: one object per spec, so meshing compiles once."""
+    return functools.partial(_sdf_params_first, spec=spec)
+
+
+def _sdf_params_first(params, x_n, *, spec):
+    from panrecon_jax.field.model import sdf
+
+    return sdf(params, x_n, spec)
+
+
+def _mesh_metrics(r, mesh) -> dict | None:
+    """Acc / Comp / Chamfer-L1 / F-score against the GT mesh, culled to what all cameras saw."""
+    if r.scene.gt_mesh is None:
+        return None
+    from panrecon_jax.evaluation.mesh import mesh_metrics
+
+    e = r.config.eval
+    m = mesh_metrics(mesh, r.scene.gt_mesh, K=r.scene.K, c2w=r.scene.c2w,
+                     depth=lambda i: np.asarray(r.scene.depth[i], np.float32),
+                     n_samples=int(e.mesh_samples), threshold_m=float(e.fscore_threshold_m),
+                     seed=int(r.config.seed), cull_margin_m=float(e.cull_margin_m))
+    return {k: float(m[k]) for k in ("acc_cm", "comp_cm", "chamfer_l1_cm", "fscore_5cm")}
+
+
+def run_stage1(r) -> None:
+    """Geometry and colour field from RGB-D alone, then its mesh (for the association)."""
+    from panrecon_jax.geometry.mesh import save_mesh_ply
+    from panrecon_jax.train import loop
+    from panrecon_jax.train.batcher import TrainData
+
+    data = TrainData.from_scene(_train_scene(r))
+    params = loop.train(r.config, 1, data, r.norm, r.path("stage1"))
+    mesh = _mesh_of(r, params)
+    save_mesh_ply(mesh, r.path("stage1", "mesh.ply"))
+    r.log(f"  stage-1 mesh: {len(mesh.vertices)} vertices -> {r.path('stage1', 'mesh.ply')}")
+    metrics = _mesh_metrics(r, mesh)
+    if metrics is not None:
+        wd.write_json(r.path("stage1", "mesh_metrics.json"), metrics)
+        r.log("  stage-1 mesh vs GT: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+
+
+# ---- association ------------------------------------------------------------------------
+def run_association(r) -> None:
+    """3D instances on the stage-1 mesh; associated and corrected 2D labels."""
+    from panrecon_jax.association.associate import associate
+    from panrecon_jax.association.store import save_association
+    from panrecon_jax.geometry.mesh import load_mesh_ply
+    from panrecon_jax.perception.stage import load_perception
+
+    scene = _train_scene(r)
+    mesh = load_mesh_ply(r.path("stage1", "mesh.ply"))
+    labels, _ = load_perception(r.dir, scene.names)
+    depth = _depth_stack(scene)
+    rendered = _fallback_depth(r, scene, depth)
+    result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes, r.config.association,
+                       rendered_depth=rendered)
+    save_association(result, r.dir)
+    r.log(f"  {result.num_instances} 3D instances ({result.method}) -> {r.path('association')}")
+
+
+def _fallback_depth(r, scene, depth: np.ndarray) -> np.ndarray | None:
+    """Depth rendered from the stage-1 field where the sensor has holes (None if it has none)."""
+    holes = float(np.mean(depth <= 0))
+    if holes < float(r.config.association.render_fallback_min_holes):
+        return None
+    from panrecon_jax.field.model import render_image
+    from panrecon_jax.train import loop
+
+    params = loop.load_params(r.config, 1, r.path("stage1"))
+    r.log(f"  {holes:.1%} of depth pixels are holes: rendering stage-1 depth as fallback")
+    out = np.stack([render_image(params, scene.K[i], scene.c2w[i], scene.height, scene.width,
+                                 r.norm, r.config.field)["depth"] for i in range(scene.num_frames)])
+    return out.astype(np.float32)
+
+
+# ---- stage 2 ----------------------------------------------------------------------------
+def run_stage2(r) -> None:
+    """The panoptic field: geometry, colour, semantics (+ distilled features), instances."""
+    from panrecon_jax.association.store import load_association
+    from panrecon_jax.perception.stage import load_perception
+    from panrecon_jax.train import loop
+    from panrecon_jax.train.batcher import TrainData
+
+    scene = _train_scene(r)
+    assoc = load_association(r.dir)
+    _, features = load_perception(r.dir, scene.names)
+    # thing pixels of dropped (unmatched) masks carry instance 0: the step puts no loss there
+    data = TrainData.from_scene(scene).with_labels(
+        np.stack([f.semantic for f in assoc.associated]),
+        np.stack([f.instance for f in assoc.associated]), features)
+    init = loop.load_params(r.config, 1, r.path("stage1")) \
+        if r.config.train.stage2_init == "stage1" else None
+    loop.train(r.config, 2, data, r.norm, r.path("stage2"), init_params=init)
+
+
+# ---- export -----------------------------------------------------------------------------
+def run_export(r) -> None:
+    """Panoptic mesh (+ coloured variants, GLB), point cloud, renders, classes.json."""
+    from panrecon_jax.export.figures import up_from_cameras
+    from panrecon_jax.export.stage import write_exports
+    from panrecon_jax.geometry.mesh import save_mesh_ply
+    from panrecon_jax.geometry.views import surface_render_fn, vertex_labels
+    from panrecon_jax.train import loop
+
+    params = loop.load_params(r.config, 2, r.path("stage2"))
+    mesh = _mesh_of(r, params)
+    save_mesh_ply(mesh, r.path("stage2", "mesh.ply"))
+    thing = r.classes.thing_mask()
+    lab = vertex_labels(params, np.asarray(mesh.vertices), r.norm, r.config.field, thing)
+    test = _test_scene(r) if len(r.split[1]) else _train_scene(r).select([0])
+    views = {"K": test.K, "c2w": test.c2w, "names": test.names, "height": test.height,
+             "width": test.width, "depth_range": _depth_range(test)}
+    render_fn = surface_render_fn(params, r.norm, r.config.field, thing)
+    summary = write_exports(
+        r.dir, r.classes, r.config.export,
+        mesh={"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
+              "semantic": lab["semantic"], "instance": lab["instance"], "rgb": lab["rgb"]},
+        render_fn=render_fn, views=views, up=up_from_cameras(r.scene.c2w))
+    r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
+
+
+def _depth_range(scene) -> tuple[float, float]:
+    d = np.asarray(scene.depth[:], np.float32)
+    v = d[d > 0]
+    return (float(np.percentile(v, 1)), float(np.percentile(v, 99))) if v.size else (0.1, 10.0)
+
+
+# ---- eval -------------------------------------------------------------------------------
+PERCENT_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "mesh_miou", "mesh_mcov")
+
+
+def run_eval(r) -> None:
+    """Held-out test views rendered from the final field, and the exported mesh, against GT."""
+    from panrecon_jax.evaluation.instance import coverage
+    from panrecon_jax.evaluation.labels3d import mesh_label_metrics
+    from panrecon_jax.evaluation.panoptic import panoptic_quality
+    from panrecon_jax.evaluation.semantic import semantic_metrics
+    from panrecon_jax.export.figures import up_from_cameras
+    from panrecon_jax.export.meshes import read_labelled_ply
+    from panrecon_jax.export.report import make_figures, write_report
+    from panrecon_jax.geometry.views import label_images
+    from panrecon_jax.train import loop
+
+    protocol = str(r.config.eval.protocol)
+    thing = r.classes.thing_mask()
+    params = loop.load_params(r.config, 2, r.path("stage2"))
+    ply = read_labelled_ply(r.path("export", "panoptic_mesh.ply"))
+    import trimesh
+
+    mesh = trimesh.Trimesh(ply["vertices"], ply["faces"], process=False)
+    metrics: dict = {"protocol": protocol}
+    details: dict = {}
+    geo = _mesh_metrics(r, mesh)
+    if geo is not None:
+        metrics.update(geo)
+    test = _test_scene(r)
+    comparisons = {}
+    if test.num_frames and test.has_labels:
+        remap = r.classes.remap_table(test.classes)
+        preds = [label_images(params, test.K[i], test.c2w[i], test.height, test.width, r.norm,
+                              r.config.field, thing) for i in range(test.num_frames)]
+        pred_sem = np.stack([p["semantic"] for p in preds])
+        pred_ins = np.stack([p["instance"] for p in preds])
+        gt_sem = remap[np.asarray(test.semantic[:], np.int64)]
+        gt_ins = np.where(thing[gt_sem], np.asarray(test.instance[:], np.int64), 0)
+        pq = panoptic_quality(pred_sem, pred_ins, gt_sem, gt_ins, thing_mask=thing,
+                              protocol=protocol)
+        sem = semantic_metrics(pred_sem, gt_sem, r.classes.num_classes)
+        cov = coverage(pred_ins, gt_ins, gt_valid=gt_ins > 0)
+        metrics.update(pq_s=pq["pq"], sq=pq["sq"], rq=pq["rq"], miou=sem["miou"],
+                       macc=sem["macc"], mcov=cov["mcov"], mwcov=cov["mwcov"])
+        details.update(pq_th=pq["pq_th"], pq_st=pq["pq_st"], per_class=pq["per_class"])
+        for k in range(min(3, test.num_frames)):
+            comparisons[test.names[k]] = (
+                {"rgb": np.asarray(test.rgb[k]), "semantic": gt_sem[k], "instance": gt_ins[k]},
+                {"rgb": preds[k]["rgb"], "semantic": pred_sem[k], "instance": pred_ins[k]})
+    if r.scene.gt_mesh is not None and r.scene.classes is not None:
+        gt_mesh = r.scene.gt_mesh.copy()
+        remap = r.classes.remap_table(r.scene.classes)
+        gsem = remap[np.asarray(r.scene.gt_mesh.vertex_attributes["semantic"], np.int64)]
+        gt_mesh.vertex_attributes = {
+            "semantic": gsem,
+            "instance": np.where(thing[gsem], r.scene.gt_mesh.vertex_attributes["instance"], 0)}
+        lab3d = mesh_label_metrics(mesh, ply["semantic"], ply["instance"], gt_mesh,
+                                   num_classes=r.classes.num_classes, thing_mask=thing,
+                                   max_dist_m=float(r.config.eval.mesh_label_max_dist_m),
+                                   protocol=protocol)
+        metrics.update(mesh_miou=lab3d["mesh_miou"], mesh_mcov=lab3d["mesh_mcov"])
+    up = up_from_cameras(r.scene.c2w)
+    figures = make_figures(r.dir, r.classes, comparisons=comparisons,
+                           mesh={"vertices": ply["vertices"], "faces": ply["faces"],
+                                 "semantic": ply["semantic"], "instance": ply["instance"]}, up=up)
+    timings = {s: r.stage_seconds(s) for s in ("perception", "stage1", "association", "stage2",
+                                               "export") if r.stage_seconds(s) is not None}
+    report_metrics = {("pq" if k == "pq_s" else k): v for k, v in metrics.items()}
+    write_report(r.dir, {**report_metrics, **details}, timings, protocol=protocol,
+                 figures=figures, classes=r.classes, title=f"panrecon_jax: {r.config.name}")
+    out = {k: (100.0 * float(v) if k in PERCENT_KEYS else v) for k, v in metrics.items()}
+    wd.write_json(r.path("eval", "metrics.json"), out)
+    r.log("  " + ", ".join(f"{k} {v:.2f}" for k, v in out.items() if isinstance(v, float)))
