@@ -118,6 +118,7 @@ def test_ply_round_trip_keeps_vertex_properties(tmp_path):
     back = gm.load_mesh_ply(path)
     np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-5)
     np.testing.assert_array_equal(back.faces, mesh.faces)
+    np.testing.assert_allclose(back.vertex_normals, mesh.vertex_normals, atol=1e-6)
     for k, a in attrs.items():
         np.testing.assert_array_equal(back.vertex_attributes[k], a)
         assert back.vertex_attributes[k].dtype == a.dtype

@@ -119,6 +119,9 @@ def save_mesh_ply(mesh: trimesh.Trimesh, path: str | os.PathLike,
                   vertex_attrs: Mapping[str, np.ndarray] | None = None) -> None:
     """Write a binary PLY atomically with extra per-vertex properties (int or float [V])."""
     out = mesh.copy()
+    has_normals = "vertex_normals" in mesh._cache
+    if has_normals:  # copy() drops cached normals; keep the SDF-gradient ones
+        out.vertex_normals = np.asarray(mesh.vertex_normals)
     out.vertex_attributes = {}
     for name, arr in (vertex_attrs or {}).items():
         arr = np.asarray(arr)
@@ -129,7 +132,7 @@ def save_mesh_ply(mesh: trimesh.Trimesh, path: str | os.PathLike,
             raise ValueError(f"{path}: vertex attribute name {name!r} is reserved in PLY")
         out.vertex_attributes[name] = arr
     data = trimesh.exchange.ply.export_ply(out, encoding="binary",
-                                           vertex_normal="vertex_normals" in mesh._cache,
+                                           vertex_normal=has_normals,
                                            include_attributes=True)
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
@@ -150,4 +153,6 @@ def load_mesh_ply(path: str | os.PathLike) -> trimesh.Trimesh:
         for name in raw.dtype.names:
             if name not in _PLY_CORE and raw[name].ndim == 1:
                 mesh.vertex_attributes[name] = np.asarray(raw[name])
+        if {"nx", "ny", "nz"} <= set(raw.dtype.names):  # keep the stored (SDF) normals
+            mesh.vertex_normals = np.stack([raw["nx"], raw["ny"], raw["nz"]], -1)
     return mesh
