@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from panrecon_jax.evaluation.panoptic import panoptic_quality
 
@@ -83,3 +85,24 @@ def test_bad_inputs_raise():
         panoptic_quality(a, a, a, a[:1], thing_mask=THING)
     with pytest.raises(ValueError, match="gt_sem: class ids"):
         panoptic_quality(a, a, a + 5, a, thing_mask=THING)
+
+
+@given(st.integers(0, 2**31 - 1))
+@settings(max_examples=15)
+def test_pq_is_sq_times_rq_per_class_and_ignores_id_values(seed):
+    rng = np.random.default_rng(seed)
+    shape = (2, 5, 6)
+    gt_sem = rng.integers(0, 5, size=shape)
+    gt_inst = np.where(THING[gt_sem], rng.integers(0, 3, size=shape), 0)
+    p_sem = np.where(rng.uniform(size=shape) < 0.7, gt_sem, rng.integers(0, 5, size=shape))
+    p_inst = np.where(rng.uniform(size=shape) < 0.8, gt_inst, rng.integers(0, 4, size=shape))
+    for protocol in ("panoptic_lifting", "authors"):
+        out = panoptic_quality(p_sem, p_inst, gt_sem, gt_inst, thing_mask=THING,
+                               protocol=protocol)
+        assert 0 <= out["pq"] <= out["sq"] + 1e-12 <= 1 + 1e-12
+        for c in out["per_class"].values():
+            assert c["pq"] == pytest.approx(c["sq"] * c["rq"])
+        relabel = np.array([0, 9, 4, 70, 2])  # injective: the same segments, other ids
+        again = panoptic_quality(p_sem, relabel[p_inst], gt_sem, gt_inst, thing_mask=THING,
+                                 protocol=protocol)
+        assert again["pq"] == pytest.approx(out["pq"]) and again["tp"] == out["tp"]
