@@ -44,7 +44,7 @@ def _mesh_of(r, params) -> "trimesh.Trimesh":  # noqa: F821
     spec = FieldSpec.from_config(r.config.field)
     return extract_mesh(_sdf_fn(spec), r.norm, resolution=int(g.mesh_resolution),
                         chunk=int(g.chunk), min_fragment_frac=float(g.min_fragment_frac),
-                        params=params)
+                        block=int(g.block), margin=float(g.coarse_margin), params=params)
 
 
 @functools.lru_cache(maxsize=4)

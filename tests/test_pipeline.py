@@ -1,0 +1,83 @@
+"""The whole pipeline on the smoke config: every stage's outputs, resume, re-evaluation."""
+
+import json
+
+import numpy as np
+import pytest
+
+from panrecon_jax import pipeline
+from panrecon_jax.config import load_config
+from panrecon_jax.export.meshes import read_labelled_ply
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("smoke")
+    config = load_config("configs/smoke.py", {"workdir": str(workdir),
+                                              "pipeline.stop_after": "association"})
+    logs = []
+    pipeline.run(config, log=logs.append)  # a run stopped after association ("killed")
+    config = load_config("configs/smoke.py", {"workdir": str(workdir)})
+    logs2 = []
+    metrics = pipeline.run(config, log=logs2.append)  # the same command continues it
+    return workdir, config, metrics, logs, logs2
+
+
+def test_stop_after_then_rerun_continues_without_redoing_stages(smoke_run):
+    workdir, _, _, logs, logs2 = smoke_run
+    assert any("association: done" in line for line in logs)
+    assert not any("stage2" in line for line in logs)
+    for stage in ("stage1", "perception", "association"):
+        assert any(f"{stage}: complete, skipped" in line for line in logs2), stage
+    for stage in ("stage2", "export", "eval"):
+        assert any(f"{stage}: done" in line for line in logs2), stage
+
+
+def test_workdir_holds_every_stage_output(smoke_run):
+    workdir = smoke_run[0]
+    for rel in ("config.json", "scene_norm.json", "stage1/mesh.ply", "stage1/mesh_metrics.json",
+                "stage1/metrics.jsonl", "perception/done.json", "association/done.json",
+                "stage2/metrics.jsonl", "export/panoptic_mesh.ply", "export/panoptic.glb",
+                "export/pointcloud.ply", "export/classes.json", "eval/metrics.json",
+                "eval/report.md", "eval/timings.json"):
+        assert (workdir / rel).is_file(), rel
+    assert list((workdir / "export" / "renders").glob("*_panoptic.png"))
+
+
+def test_panoptic_mesh_labels_are_consistent(smoke_run):
+    workdir, config = smoke_run[0], smoke_run[1]
+    ply = read_labelled_ply(workdir / "export" / "panoptic_mesh.ply")
+    sem, ins, pan = ply["semantic"], ply["instance"], ply["panoptic"]
+    assert len(sem) == len(ply["vertices"]) > 100
+    assert np.array_equal(pan, sem * 1000 + ins)
+    classes = json.loads((workdir / "export" / "classes.json").read_text())
+    assert sem.max() <= len(config.data.classes)
+    assert classes  # names, thing/stuff and colours for every id
+
+
+def test_metrics_json_has_the_documented_keys(smoke_run):
+    workdir, metrics = smoke_run[0], smoke_run[2]
+    saved = json.loads((workdir / "eval" / "metrics.json").read_text())
+    assert saved == metrics
+    for key in ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "acc_cm", "comp_cm",
+                "chamfer_l1_cm", "fscore_5cm", "mesh_miou", "mesh_mcov"):
+        assert isinstance(saved[key], (int, float)) and np.isfinite(saved[key]), key
+    assert saved["protocol"] == "panoptic_lifting"
+    for key in ("pq_s", "miou", "mcov"):
+        assert 0.0 <= saved[key] <= 100.0
+    timings = json.loads((workdir / "eval" / "timings.json").read_text())
+    assert set(pipeline.STAGES) <= set(timings) and timings["total"] > 0
+
+
+def test_evaluate_reruns_eval_with_the_other_protocol(smoke_run):
+    workdir = smoke_run[0]
+    metrics = pipeline.evaluate(workdir, protocol="authors", log=lambda s: None)
+    assert metrics["protocol"] == "authors"
+    assert "authors" in (workdir / "eval" / "report.md").read_text()
+
+
+def test_bad_stage_names_are_errors():
+    with pytest.raises(ValueError, match="stop_after"):
+        pipeline.run(load_config("configs/smoke.py", {"pipeline.stop_after": "stage3"}))
+    with pytest.raises(ValueError, match="rerun"):
+        pipeline.run(load_config("configs/smoke.py", {"pipeline.rerun": "stage1,bogus"}))
