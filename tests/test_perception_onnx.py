@@ -49,14 +49,14 @@ def save(path, nodes, inputs, outputs):
     return str(path)
 
 
-def make_gdino(path, vocab_ids):
+def make_gdino(path, vocab_ids, mask_type=T.BOOL):
     """Logits high where input_ids equal each query's target word; constant boxes."""
     targets = np.array([vocab_ids[q[0]] for q in QUERIES], np.int64).reshape(1, -1, 1)
     scales = np.array([q[1] for q in QUERIES], np.float32).reshape(1, -1, 1)
     boxes = np.array([q[2] for q in QUERIES], np.float32)[None]
     vi = oh.make_tensor_value_info
     inputs = [vi("img", T.FLOAT, [1, 3, "h", "w"]), vi("input_ids", T.INT64, [1, "L"]),
-              vi("attention_mask", T.BOOL, [1, "L"]), vi("position_ids", T.INT64, [1, "L"]),
+              vi("attention_mask", mask_type, [1, "L"]), vi("position_ids", T.INT64, [1, "L"]),
               vi("token_type_ids", T.INT64, [1, "L"]),
               vi("text_token_mask", T.BOOL, [1, "L", "L"])]
     outputs = [vi("logits", T.FLOAT, [1, len(QUERIES), 256]),
@@ -103,7 +103,8 @@ def make_sam_decoder(path):
     outputs = [vi("masks", T.FLOAT, [1, 1, "H", "W"]), vi("iou_predictions", T.FLOAT, [1, 1])]
     i64 = lambda *v: np.array(v, np.int64)  # noqa: E731
     nodes = [const("k1024", np.array(1024.0, np.float32)), const("two", np.array(2.0, np.float32)),
-             const("one", np.array(1.0, np.float32)), const("iou", np.full((1, 1), 0.9, np.float32)),
+             const("one", np.array(1.0, np.float32)),
+             const("iou", np.full((1, 1), 0.9, np.float32)),
              const("z", i64(0)), const("o", i64(1)), const("o2", i64(2)),
              const("zero_s", np.array(0, np.int64)), const("one_s", np.array(1, np.int64)),
              const("shape4", i64(1, 1, 1, 1)), const("pre", i64(1, 1)), const("post", i64(1)),
@@ -111,7 +112,8 @@ def make_sam_decoder(path):
              oh.make_node("Div", ["longest", "k1024"], ["scale"]),
              oh.make_node("Mul", ["point_coords", "scale"], ["pc"])]
     for name, (box, axis) in {"x0": (0, 0), "y0": (0, 1), "x1": (1, 0), "y1": (1, 1)}.items():
-        nodes += [const(f"{name}_s", i64(0, box, axis)), const(f"{name}_e", i64(1, box + 1, axis + 1)),
+        nodes += [const(f"{name}_s", i64(0, box, axis)),
+                  const(f"{name}_e", i64(1, box + 1, axis + 1)),
                   oh.make_node("Slice", ["pc", f"{name}_s", f"{name}_e"], [f"{name}_3"]),
                   oh.make_node("Reshape", [f"{name}_3", "shape4"], [name])]
     for name, lo, hi in (("H", "z", "o"), ("W", "o", "o2")):
@@ -220,6 +222,15 @@ def test_grounded_sam_masks_land_on_the_box_with_the_prompt_class(models):
     np.testing.assert_array_equal(by_class["sofa"].mask, want_a)
     np.testing.assert_array_equal(by_class["chair"].mask, want_c)
     assert by_class["sofa"].score == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-5)
+
+
+def test_detector_with_int64_attention_mask_still_runs(models, tmp_path):
+    ids = {w: i for i, w in enumerate(VOCAB)}
+    path = make_gdino(tmp_path / "gd_int.onnx", ids, mask_type=T.INT64)
+    model = gs.GroundedSAM.from_config(onnx_config(models, **{
+        "perception.onnx.groundingdino": path}))
+    xyxy, cls, score = model.detect(frame())
+    np.testing.assert_array_equal(np.sort(cls), [2, 3])
 
 
 def test_onnx_backends_through_the_perception_stage(models, tmp_path):

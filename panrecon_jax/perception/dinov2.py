@@ -26,7 +26,7 @@ DINOV2_INPUTS = ("pixel_values",)
 
 
 def tokens_to_grid(out: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """float32 [h, w, c] from model output [1, T, c] (T >= h w, extra tokens first) or [1, c, h, w]."""
+    """float32 [h, w, c] from output [1, T >= h w, c] (extra tokens first) or [1, c, h, w]."""
     out = np.asarray(out, np.float32)
     h, w = hw
     if out.ndim == 4 and out.shape[0] == 1 and out.shape[2:] == (h, w):

@@ -9,7 +9,7 @@ groundingdino (Grounding DINO, e.g. SwinT-OGC), the export of IDEA-Research's
                                                     longer at most 1333) or fixed by the
                                                     export (we resize to exactly that)
              input_ids        int64 [1, L]          BERT word pieces of the caption
-             attention_mask   bool [1, L]           all True
+             attention_mask   bool [1, L]           all True (an int64 export gets 1s)
              position_ids     int64 [1, L]          restart at 0 in every phrase
              token_type_ids   int64 [1, L]          all 0
              text_token_mask  bool [1, L, L]        True within a phrase ('.'-separated,
@@ -58,7 +58,7 @@ from tokenizers import BertWordPieceTokenizer
 from panrecon_jax.config import class_registry
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.perception.label_prep import Detection
-from panrecon_jax.perception.onnx_io import imagenet_tensor, open_session, static_hw
+from panrecon_jax.perception.onnx_io import cast_feeds, imagenet_tensor, open_session, static_hw
 
 GDINO_INPUTS = ("img", "input_ids", "attention_mask", "position_ids", "token_type_ids",
                 "text_token_mask")
@@ -225,7 +225,7 @@ class GroundedSAM:
                                            int(self.cfg.gdino_max_side))
         feeds = {k: v for k, v in self.text.items() if k != "token_class"}
         feeds["img"] = imagenet_tensor(rgb, size)
-        logits, boxes = self.gdino.run(list(GDINO_OUTPUTS), feeds)
+        logits, boxes = self.gdino.run(list(GDINO_OUTPUTS), cast_feeds(self.gdino, feeds))
         return select_boxes(logits[0], boxes[0], self.text["token_class"],
                             self.registry.num_classes, hw,
                             box_threshold=float(self.cfg.box_threshold),
@@ -249,7 +249,7 @@ class GroundedSAM:
                      "mask_input": np.zeros((1, 1, 256, 256), np.float32),
                      "has_mask_input": np.zeros(1, np.float32),
                      "orig_im_size": np.array(hw, np.float32)}
-            out, iou = self.decoder.run(list(SAM_DECODER_OUTPUTS), feeds)
+            out, iou = self.decoder.run(list(SAM_DECODER_OUTPUTS), cast_feeds(self.decoder, feeds))
             best = int(np.argmax(iou[0]))
             masks.append(upsample_mask(out[0, best], hw, inner) > 0.0)
         return masks

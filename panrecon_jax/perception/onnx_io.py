@@ -60,3 +60,14 @@ def imagenet_tensor(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
     x = (img.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+
+_ORT_DTYPES = {"tensor(bool)": np.bool_, "tensor(int64)": np.int64, "tensor(int32)": np.int32,
+               "tensor(float)": np.float32, "tensor(float16)": np.float16}
+
+
+def cast_feeds(session: ort.InferenceSession, feeds: dict[str, np.ndarray]) -> dict:
+    """Feeds cast to the element types the model declares (exports differ: bool or int64 masks)."""
+    types = {i.name: i.type for i in session.get_inputs()}
+    return {k: np.asarray(v).astype(_ORT_DTYPES.get(types.get(k), np.asarray(v).dtype),
+                                    copy=False) for k, v in feeds.items()}

@@ -77,10 +77,13 @@ def smooth_field(hw: tuple[int, int], channels: int, rng: np.random.Generator,
 
 def one_hot_pool(labels: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(ids int64 [K] present in labels [H, W], area fractions float64 [h, w, K] per cell)."""
-    ids, inverse = np.unique(np.asarray(labels), return_inverse=True)
-    onehot = np.zeros((labels.size, ids.size), np.float32)
-    onehot[np.arange(labels.size), inverse.reshape(-1)] = 1.0
-    return ids.astype(np.int64), area_pool(onehot.reshape(*labels.shape, ids.size), hw)
+    flat = np.asarray(labels, np.int64).reshape(-1)
+    ids = np.flatnonzero(np.bincount(flat))  # label ids are small non-negative ints
+    lut = np.zeros(ids[-1] + 1, np.int64)
+    lut[ids] = np.arange(ids.size)
+    onehot = np.zeros((flat.size, ids.size), np.float32)
+    onehot[np.arange(flat.size), lut[flat]] = 1.0
+    return ids, area_pool(onehot.reshape(*labels.shape, ids.size), hw)
 
 
 def simulated_feature_map(sem: np.ndarray, inst: np.ndarray, emb: np.ndarray, offsets,

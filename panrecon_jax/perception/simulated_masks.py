@@ -23,7 +23,11 @@ shows on ScanNet / KITTI-360 is one knob:
 - instance ids: the detection order is shuffled, so ids are random in every frame.
 
 Preset values live in `PRESETS`; a config value >= 0 in config.perception.simulated
-overrides the preset's (-1 = use the preset).
+overrides the preset's (-1 = use the preset). Calibration (raw per-frame labels vs GT on the
+default 100-frame synthetic room, frame-averaged mIoU, `experiments/perception_quality.py`):
+easy 79, realistic 62 (target 55-65, Grounded-SAM on ScanNet), hard 37. The knobs were set
+from the failure rates above and adjusted by hand between measurements; nothing in the
+model looks at a metric.
 """
 
 from __future__ import annotations
