@@ -1,1 +1,7 @@
-"""perception stage of panrecon_jax (see DESIGN.md section 2)."""
+"""perception stage of panrecon_jax (see DESIGN.md section 6).
+
+labels (FrameLabels contract), label_prep (detections -> labels), simulated_masks /
+simulated_features (ground truth + noise), precomputed (external files, the on-disk
+format), grounded_sam / dinov2 / onnx_io (onnxruntime), features (cell mapping, PCA),
+overlay, quality (frame-level scores), stage (run_perception / load_perception).
+"""
