@@ -1,5 +1,8 @@
 """Synthetic scenes: determinism, label content, depth/mesh/pose consistency, street depth modes."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import trimesh
@@ -260,3 +263,29 @@ def test_bad_street_depth_mode_is_an_error_naming_the_field():
     with pytest.raises(ValueError, match="street_depth"):
         synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=2,
                                                street_depth="radar"))
+
+
+def test_room_scene_bounds_are_the_room(room):
+    norm = room.normalization(trim=0.0)
+    np.testing.assert_allclose(norm.bounds_min, [0, 0, 0], atol=0.05)
+    np.testing.assert_allclose(norm.bounds_max, synthetic_room.ROOM_SIZE, atol=0.05)
+
+
+def test_make_scene_script_writes_a_loadable_scene(tmp_path):
+    from panrecon_jax.data.sevenscenes import load_sevenscenes
+
+    out = tmp_path / "room"
+    cmd = [sys.executable, str(REPO / "experiments/make_scene.py"),
+           f"--config={REPO / 'configs/smoke.py'}", f"--out={out}",
+           "--config.data.synthetic.num_frames=3", "--config.data.synthetic.height=24",
+           "--config.data.synthetic.width=32", "--config.data.synthetic.mesh_subdivisions=0"]
+    subprocess.run(cmd, check=True, capture_output=True, cwd=REPO, timeout=120)
+    assert (out / "preview.png").is_file() and (out / "gt_mesh.ply").is_file()
+    back = load_sevenscenes(out, classes=ClassRegistry.from_specs(synthetic_room.ROOM_CLASSES))
+    made = synthetic_room.make_room(load_config(str(REPO / "configs/smoke.py"), {
+        "data.synthetic.num_frames": 3, "data.synthetic.height": 24,
+        "data.synthetic.width": 32, "data.synthetic.mesh_subdivisions": 0}).data.synthetic,
+        seed=0)
+    np.testing.assert_array_equal(np.asarray(back.instance[:]), made.instance)
+    np.testing.assert_allclose(np.asarray(back.depth[:]), made.depth, atol=6e-4)
+    np.testing.assert_allclose(back.c2w, made.c2w, atol=1e-12)

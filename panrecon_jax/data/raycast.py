@@ -98,30 +98,35 @@ def cast(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: int, width
     return t_best, part, dirs
 
 
-def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Deterministic per-lattice-point value in [0, 1) (integer mixing, uint32 arithmetic)."""
-    h = (ix.astype(np.uint32) * np.uint32(73856093)) ^ (iy.astype(np.uint32) * np.uint32(19349663))
-    h ^= (iz.astype(np.uint32) * np.uint32(83492791)) ^ (seed.astype(np.uint32)
-                                                         * np.uint32(2654435761))
-    h ^= h >> np.uint32(16)
+_PRIMES = (np.uint32(73856093), np.uint32(19349663), np.uint32(83492791))
+
+
+def _mix01(h: np.ndarray) -> np.ndarray:
+    """uint32 [M] -> float32 [M] in [0, 1): an integer finaliser (xor-shift-multiply)."""
+    h = h ^ (h >> np.uint32(16))
     h *= np.uint32(0x7FEB352D)
     h ^= h >> np.uint32(15)
     h *= np.uint32(0x846CA68B)
     h ^= h >> np.uint32(16)
-    return h.astype(np.float64) / 4294967296.0
+    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
 def value_noise(p: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Smooth noise float [M] in [0, 1] at points p [M, 3] (lattice units), per-point seed [M]."""
+    """Smooth noise float32 [M] in [0, 1] at points p [M, 3] (lattice units), seeds [M]."""
     base = np.floor(p)
-    f = p - base
+    f = (p - base).astype(np.float32)
     w = f * f * (3.0 - 2.0 * f)
-    b = base.astype(np.int64)
-    out = np.zeros(len(p))
-    for corner in range(8):
-        o = np.array([(corner >> k) & 1 for k in range(3)])
-        weight = np.prod(np.where(o == 1, w, 1.0 - w), axis=1)
-        out += weight * _hash01(b[:, 0] + o[0], b[:, 1] + o[1], b[:, 2] + o[2], seed)
+    b = base.astype(np.int64).astype(np.uint32)  # wraps modulo 2^32, as the hash wants
+    s = seed.astype(np.uint32) * np.uint32(2654435761)
+    terms = [[(b[:, a] + np.uint32(o)) * _PRIMES[a] for o in (0, 1)] for a in range(3)]
+    out = np.zeros(len(p), np.float32)
+    for oz in (0, 1):
+        wz = w[:, 2] if oz else 1.0 - w[:, 2]
+        for oy in (0, 1):
+            wy = w[:, 1] if oy else 1.0 - w[:, 1]
+            hyz = terms[1][oy] ^ terms[2][oz] ^ s
+            h0, h1 = _mix01(terms[0][0] ^ hyz), _mix01(terms[0][1] ^ hyz)
+            out += (wz * wy) * (h0 + w[:, 0] * (h1 - h0))
     return out
 
 
@@ -203,7 +208,7 @@ def lidar_mask(K: np.ndarray, c2w: np.ndarray, height: int, width: int, *,
     d_el = elev - elevations_deg[ring]
     d_az = (azim - beam_az * azimuth_step_deg) * np.cos(np.radians(elev))
     dist = np.hypot(d_el, d_az)
-    pix_deg = np.degrees(1.0 / K[0, 0]) * 1.0
+    pix_deg = np.degrees(1.0 / K[0, 0])  # about one pixel at the image centre
     beam = ring.astype(np.int64) * 100_000 + (beam_az.astype(np.int64) + 50_000)
     order = np.lexsort((dist, beam))
     first = np.ones(len(order), bool)
@@ -217,7 +222,7 @@ def lidar_mask(K: np.ndarray, c2w: np.ndarray, height: int, width: int, *,
 
 def render_frames(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: int,
                   width: int, *, max_depth: float = np.inf) -> dict[str, np.ndarray]:
-    """Stacks rgb [N, H, W, 3], depth [N, H, W], semantic, instance [N, H, W] for poses [N, 4, 4]."""
+    """Stacks rgb [N, H, W, 3], depth, semantic, instance [N, H, W] for c2w poses [N, 4, 4]."""
     n = len(c2w)
     out = {"rgb": np.empty((n, height, width, 3), np.uint8),
            "depth": np.empty((n, height, width), np.float32),

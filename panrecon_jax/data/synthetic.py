@@ -9,6 +9,7 @@ attributes 'semantic' and 'instance'). Deterministic from the seed.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from panrecon_jax.data.classes import instance_palette
@@ -33,9 +34,9 @@ def make_synthetic_scene(config) -> Scene:
 
 
 def _depth_colors(depth: np.ndarray, max_depth: float) -> np.ndarray:
-    """uint8 [H, W, 3]: near = yellow, far = blue (square-root scale), no depth = black."""
-    x = np.sqrt(np.clip(depth / max(max_depth, 1e-6), 0.0, 1.0))[..., None]
-    rgb = np.array([250, 230, 40]) * (1 - x) + np.array([40, 50, 150]) * x
+    """uint8 [H, W, 3] turbo colours of depth (square-root scale), no depth = black."""
+    x = np.sqrt(np.clip(depth / max(max_depth, 1e-6), 0.0, 1.0))
+    rgb = cv2.applyColorMap(np.round(x * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
     return np.where(depth[..., None] > 0, rgb, 0).astype(np.uint8)
 
 

@@ -76,6 +76,13 @@ def _cabinet(b: Builder, pose, look: Look, handle: Look):
         b.add(prim.BOX, (sx, 0.235, 1.0), (0.015, 0.015, 0.12), handle, lab, pose=pose)
 
 
+def _sideboard(b: Builder, pose, look: Look, handle: Look):
+    lab = b.new_object("cabinet")
+    b.add(prim.BOX, (0, 0, 0.4), (0.6, 0.2, 0.4), look, lab, pose=pose)
+    for sx in (-0.3, 0.3):
+        b.add(prim.BOX, (sx, 0.215, 0.6), (0.1, 0.015, 0.015), handle, lab, pose=pose)
+
+
 def _bed(b: Builder, pose, wood: Look, cover: Look, pillow: Look):
     lab = b.new_object("bed")
     b.add(prim.BOX, (-0.03, 0, 0.15), (0.97, 0.75, 0.15), wood, lab, pose=pose)
@@ -158,6 +165,10 @@ def room_parts(classes: ClassRegistry, rng: np.random.Generator) -> list[prim.Pa
     _cabinet(b, (cx, 4.76, np.pi), cab, handle)
     _cabinet(b, (cx + 0.61, 4.76, np.pi), cab, handle)
     _plant(b, (5.55, 4.6, jit(1.0)), pot, leaves, crown_r=0.28)
+    _chair(b, (1.8 + jit(), 4.6, np.pi + jit(0.2)), wood_chair, metal)  # a look-alike, alone
+    # East wall: a low sideboard (a cabinet that looks unlike the tall pair).
+    _sideboard(b, (5.78, 3.0 + jit(0.1), np.pi / 2),
+               b.look(prim.STRIPES, (0.45, 0.3, 0.18), (0.36, 0.23, 0.13), 0.06), handle)
     # Bed in the south-east corner, headboard on the east wall; nightstand box with a lamp.
     _bed(b, (4.98, 0.8 + jit(0.04), 0.0), b.look(prim.STRIPES, (0.5, 0.33, 0.2), (0.4, 0.25, 0.14),
                                                  0.05),
@@ -175,26 +186,30 @@ def room_parts(classes: ClassRegistry, rng: np.random.Generator) -> list[prim.Pa
     _box(b, (bx + 0.51, 0.3, 0.0), 0.0, (0.25, 0.22, 0.2), card)
     _box(b, (bx + 0.05, 0.3, 0.35 + jit(0.1)), 0.4, (0.17, 0.15, 0.15),
          b.look(prim.STRIPES, (0.25, 0.35, 0.7), (0.85, 0.85, 0.85), 0.05))
+    _plant(b, (3.3 + jit(0.05), 0.36, jit(1.0)), pot, leaves, crown_r=0.3)
     return b.parts
 
 
 def room_trajectory(num_frames: int, rng: np.random.Generator) -> np.ndarray:
-    """c2w float64 [N, 4, 4]: a loop looking in at the room's middle, then one looking out.
+    """c2w float64 [N, 4, 4]: two loops, looking in at the room's middle, out, then in again.
 
-    Eye height ~1.5 m; the first loop sees the dining group from every side (and the far
-    walls behind it), the second, smaller loop faces the walls, so every object is seen
-    again after a long gap. Small yaw and pitch oscillations vary the views.
+    Eye height ~1.5 m. Looking in sees the dining group from every side (and the far walls
+    behind it); the smaller looking-out stretch faces the furniture along the walls; the
+    last stretch comes back to the dining group, so every object is seen again after a long
+    gap. Small yaw and pitch oscillations vary the views.
     """
     X, Y, _ = ROOM_SIZE
     t = (np.arange(num_frames) + 0.5) / num_frames
     theta = rng.uniform(0, 2 * np.pi) + 4 * np.pi * t
-    s = np.clip((t - 0.44) / 0.12, 0, 1)
-    s = s * s * (3 - 2 * s)  # smoothstep from looking in (0) to looking out (1)
+    ramp = lambda x: np.clip(x, 0, 1) ** 2 * (3 - 2 * np.clip(x, 0, 1))  # noqa: E731
+    s = ramp((t - 0.36) / 0.1) - ramp((t - 0.8) / 0.1)  # looking in (0), out (1), in again
     rx, ry = 2.0 - 0.5 * s, 1.5 - 0.5 * s
     eye = np.stack([X / 2 + rx * np.cos(theta), Y / 2 + ry * np.sin(theta),
                     EYE_HEIGHT + 0.07 * np.sin(2 * np.pi * 3 * t)], 1)
     yaw = theta + np.pi * (1 - s) + 0.3 * np.sin(2 * np.pi * 7 * t)
-    pitch = -(0.38 * (1 - s) + 0.12 * s) + (0.06 + 0.32 * s) * np.sin(2 * np.pi * 5 * t)
+    # looking in: now and then up at the far wall and the ceiling; looking out: down at
+    # the furniture along the walls
+    pitch = -(0.3 * (1 - s) + 0.4 * s) + 0.13 * np.sin(2 * np.pi * 5 * t)
     fwd = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], 1)
     return np.stack([raycast.look_at(e, e + f) for e, f in zip(eye, fwd)])
 
