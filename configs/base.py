@@ -71,7 +71,7 @@ def get_config() -> ml_collections.ConfigDict:
                  "confusion", "boundary_px", "jagged", "over_seg", "under_seg", "false_pos",
                  "score_noise"):
         p.simulated[knob] = -1.0
-    p.simulated.feature_noise = 0.8  # simulated DINOv2 noise amplitude (ours)
+    p.simulated.feature_noise = 0.6  # simulated DINOv2 noise amplitude (ours)
     p.simulated.feature_instance = 0.3  # instance offset length vs unit class embedding (ours)
     p.simulated.feature_similarity = 0.5  # cosine of look-alike class embeddings (ours)
     p.precomputed = ml_collections.ConfigDict()
