@@ -17,6 +17,7 @@ def get_config():
     c.data.synthetic.height = 48
     c.data.synthetic.width = 64
     c.data.test_every = 4
+    c.data.synthetic.mesh_subdivisions = 0  # 20 cm GT mesh edges: fast tests
     for vol in (c.field.geometry, c.field.color, c.field.semantic, c.field.instance):
         vol.levels = 6
         vol.log2_table = 12

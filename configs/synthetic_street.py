@@ -32,4 +32,5 @@ def get_config():
     c.field.sampling.band_m = 0.3
     c.field.sdf_tau_m = 0.5
     c.association.visibility_tol_m = 0.3
+    c.field.max_instances = 96  # the street has ~50 instances (+ slot 0)
     return c
