@@ -1,0 +1,80 @@
+"""The paper's losses as pure functions with keyword-only arguments and validity masks.
+
+Every loss is a mean over the entries its mask marks valid (0 when none are): masks are
+float32 or bool, shaped like the per-entry loss. Units: the SDF loss compares SDF and the
+along-ray distance b in METRES (the field's normalised SDF times SceneNorm.scale), so
+`tau`, `beta` and the band are the metric values of the config (sdf_tau_m, sdf_beta in
+1/m). The eikonal term is in normalised units, where |grad s_n| = 1 for a true SDF.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+PROB_FLOOR = 1e-6  # log of a composited probability is floored here (empty rays)
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of x over mask (same shape), 0 when empty; masked-out entries may be NaN."""
+    m = mask.astype(bool)
+    return jnp.sum(jnp.where(m, x, 0.0)) / jnp.maximum(jnp.sum(m.astype(x.dtype)), 1.0)
+
+
+def sdf_loss_terms(*, sdf: jax.Array, b: jax.Array, tau: float,
+                   beta: float) -> tuple[jax.Array, jax.Array]:
+    """Per-sample truncated SDF loss and its near-surface mask (paper eq. L_SDF).
+
+    sdf, b: float32 [...] metres; b = D(x) - rho is the along-ray distance from the sample to
+    the observed surface. |b| <= tau: |s - b|; otherwise max(0, exp(-beta s) - 1, s - b).
+    """
+    near = jnp.abs(b) <= tau
+    # exp only where it matters: beta s is clamped so a large negative sdf cannot overflow
+    free = jnp.maximum(jnp.maximum(jnp.expm1(-beta * jnp.maximum(sdf, -30.0 / beta)), 0.0),
+                       sdf - b)
+    return jnp.where(near, jnp.abs(sdf - b), free), near
+
+
+def sdf_loss(*, sdf: jax.Array, b: jax.Array, mask: jax.Array, tau: float,
+             beta: float) -> tuple[jax.Array, jax.Array]:
+    """(near, far) means of the truncated SDF loss over valid samples [...] in each region."""
+    per, near = sdf_loss_terms(sdf=sdf, b=b, tau=tau, beta=beta)
+    mask = mask.astype(bool)
+    return masked_mean(per, mask & near), masked_mean(per, mask & ~near)
+
+
+def safe_norm(v: jax.Array) -> jax.Array:
+    """|v| over the last axis with a finite gradient at v = 0 (double-where, optax safe_norm)."""
+    sq = jnp.sum(v * v, axis=-1)
+    nz = sq > 1e-20
+    return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+
+
+def eikonal(*, grad: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean (1 - |grad s|)^2 of grad float32 [..., 3] over mask [...]."""
+    return masked_mean((1.0 - safe_norm(grad)) ** 2, mask)
+
+
+def depth_l1(*, pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean |D(x) - u_d(x)| over rays with depth; pred, target float32 [R] metres."""
+    return masked_mean(jnp.abs(pred - target), mask)
+
+
+def color_l2(*, pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean ||I(x) - u_c(x)||^2 over rays; pred, target float32 [R, 3] in [0, 1]."""
+    return masked_mean(jnp.sum((pred - target) ** 2, axis=-1), mask)
+
+
+def cross_entropy(*, probs: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean -log u_l(x)[label] of composited probabilities probs [R, K], labels int [R].
+
+    The composited distribution sums to the ray's opacity (<= 1), as in the paper, so the
+    loss also asks label-carrying rays to be opaque in the (detached) label weights.
+    """
+    p = jnp.take_along_axis(probs, labels.astype(jnp.int32)[:, None], axis=-1)[:, 0]
+    return masked_mean(-jnp.log(jnp.maximum(p, PROB_FLOOR)), mask)
+
+
+def feature_l2(*, pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean ||V_64(x) - u_v(x)||^2 over rays; pred, target float32 [R, D]."""
+    return masked_mean(jnp.sum((pred - target) ** 2, axis=-1), mask)

@@ -1,0 +1,336 @@
+"""The neural field's public API: init, SDF queries, per-point heads, ray and image rendering.
+
+Params are a plain nested dict (no Flax modules):
+  {'grid': {'geometry', 'color'[, 'semantic', 'instance']}: hash tables float32 [rows, F],
+   'sdf', 'color'[, 'semantic', 'instance']: MLPs (heads.py), 'xi': {'s0': float32 []}}
+Stage 1 params hold no semantic / instance entries at all, so they cost nothing.
+
+Points are normalised, x_n in [-1, 1]^3 (SceneNorm); the SDF is in normalised units (metres /
+scale), positive in free space. Heads follow the paper:
+  s, geo = h_s([x_n, Psi_G])            (x_n is fed too, so the SDF can start as a sphere)
+  n = ds/dx_n
+  c = h_c(Psi_C, SH(view dir), n/|n|)   sigmoid, in [0, 1]
+  l_s, v = h_sem(Psi_S, stop_grad(Psi_G))   labels do not bend geometry
+  l_i = h_ins(Psi_I)                    slot 0 = "none"
+Semantic logits have num_classes + 1 columns so a column index IS the class id; column 0
+(unknown) is pinned at -1e4 and never predicted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from panrecon_jax.field import heads, render, sampling
+from panrecon_jax.field.hash_encoding import GridSpec, encode, init_table
+from panrecon_jax.field.rays import Rays, image_rays
+from panrecon_jax.field.sampling import SamplingSpec
+
+UNKNOWN_LOGIT = -1e4  # semantic column 0 (unknown): never the argmax, ~0 probability
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldSpec:
+    """config.field as a hashable value (a static argument of jitted functions)."""
+
+    geometry: GridSpec
+    color: GridSpec
+    semantic: GridSpec
+    instance: GridSpec
+    sampling: SamplingSpec
+    sdf_hidden: int
+    sdf_layers: int
+    geo_feature_dim: int
+    softplus_beta: float
+    color_hidden: int
+    color_layers: int
+    dir_degree: int
+    semantic_hidden: int
+    semantic_layers: int
+    instance_hidden: int
+    instance_layers: int
+    feature_dim: int
+    max_instances: int
+    init_s0: float
+    sphere_init_radius: float
+    sphere_inside_out: bool
+
+    @classmethod
+    def from_config(cls, cfg) -> "FieldSpec":
+        """From config.field (a ConfigDict); a FieldSpec passes through unchanged."""
+        if isinstance(cfg, FieldSpec):
+            return cfg
+        try:
+            return cls(
+                geometry=GridSpec.from_config(cfg.geometry), color=GridSpec.from_config(cfg.color),
+                semantic=GridSpec.from_config(cfg.semantic),
+                instance=GridSpec.from_config(cfg.instance),
+                sampling=SamplingSpec.from_config(cfg.sampling),
+                sdf_hidden=int(cfg.sdf_hidden), sdf_layers=int(cfg.sdf_layers),
+                geo_feature_dim=int(cfg.geo_feature_dim), softplus_beta=float(cfg.softplus_beta),
+                color_hidden=int(cfg.color_hidden), color_layers=int(cfg.color_layers),
+                dir_degree=int(cfg.dir_degree), semantic_hidden=int(cfg.semantic_hidden),
+                semantic_layers=int(cfg.semantic_layers), instance_hidden=int(cfg.instance_hidden),
+                instance_layers=int(cfg.instance_layers), feature_dim=int(cfg.feature_dim),
+                max_instances=int(cfg.max_instances), init_s0=float(cfg.init_s0),
+                sphere_init_radius=float(cfg.sphere_init_radius),
+                sphere_inside_out=bool(cfg.get("sphere_inside_out", True)))
+        except (AttributeError, KeyError) as e:
+            raise ValueError(f"config.field is missing a key: {e}") from None
+
+    def sdf_dims(self) -> tuple[int, ...]:
+        return (3 + self.geometry.out_dim,) + (self.sdf_hidden,) * self.sdf_layers + \
+            (1 + self.geo_feature_dim,)
+
+    def color_dims(self) -> tuple[int, ...]:
+        return (self.color.out_dim + self.dir_degree ** 2 + 3,) + \
+            (self.color_hidden,) * self.color_layers + (3,)
+
+    def semantic_dims(self, num_classes: int) -> tuple[int, ...]:
+        return (self.semantic.out_dim + self.geometry.out_dim,) + \
+            (self.semantic_hidden,) * self.semantic_layers + (num_classes + self.feature_dim,)
+
+    def instance_dims(self) -> tuple[int, ...]:
+        return (self.instance.out_dim,) + (self.instance_hidden,) * self.instance_layers + \
+            (self.max_instances,)
+
+
+def init_field(key: jax.Array, field_cfg, *, num_classes: int = 0, num_instances: int = 0,
+               labels: bool = False) -> dict:
+    """Params of a fresh field (SDF a sphere); label branches only when labels=True.
+
+    num_classes C (ids 1..C); num_instances = instance slots incl. slot 0 (0 = field_cfg's
+    max_instances).
+    """
+    return _init_fn(FieldSpec.from_config(field_cfg), int(num_classes), int(num_instances),
+                    bool(labels))(key)
+
+
+@functools.lru_cache(maxsize=16)
+def _init_fn(spec: FieldSpec, num_classes: int, num_instances: int, labels: bool):
+    """init_field as one jitted function (op-by-op init compiles dozens of tiny kernels)."""
+    return jax.jit(functools.partial(_init, spec=spec, num_classes=num_classes,
+                                     num_instances=num_instances, labels=labels))
+
+
+def _init(key: jax.Array, *, spec: FieldSpec, num_classes: int, num_instances: int,
+          labels: bool) -> dict:
+    k = jax.random.split(key, 8)
+    params = {
+        "grid": {"geometry": init_table(k[0], spec.geometry), "color": init_table(k[1], spec.color)},
+        "sdf": heads.sdf_geometric_init(
+            k[2], n_pos=3, n_feat=spec.geometry.out_dim, hidden=spec.sdf_hidden,
+            layers=spec.sdf_layers, n_out=1 + spec.geo_feature_dim,
+            radius=spec.sphere_init_radius, inside_out=spec.sphere_inside_out),
+        "color": heads.mlp_init(k[3], spec.color_dims()),
+        "xi": {"s0": jnp.asarray(spec.init_s0, jnp.float32)},
+    }
+    if labels:
+        params = add_label_branches(k[4], params, spec, num_classes=num_classes,
+                                    num_instances=num_instances)
+    return params
+
+
+def add_label_branches(key: jax.Array, params: dict, field_cfg, *, num_classes: int,
+                       num_instances: int = 0) -> dict:
+    """Params with fresh semantic and instance volumes and heads added (stage 1 -> stage 2)."""
+    spec = FieldSpec.from_config(field_cfg)
+    if num_classes < 1:
+        raise ValueError(f"label branches need num_classes >= 1, got {num_classes}")
+    n_inst = num_instances or spec.max_instances
+    if n_inst != spec.max_instances:
+        spec = dataclasses.replace(spec, max_instances=n_inst)
+    k = jax.random.split(key, 4)
+    out = {**params, "grid": dict(params["grid"])}
+    out["grid"]["semantic"] = init_table(k[0], spec.semantic)
+    out["grid"]["instance"] = init_table(k[1], spec.instance)
+    out["semantic"] = heads.mlp_init(k[2], spec.semantic_dims(num_classes))
+    out["instance"] = heads.mlp_init(k[3], spec.instance_dims())
+    return out
+
+
+def has_labels(params: dict) -> bool:
+    return "semantic" in params and "instance" in params
+
+
+def _to01(x_n: jax.Array) -> jax.Array:
+    return (x_n + 1.0) * 0.5
+
+
+def _geometry(params: dict, x_n: jax.Array, spec: FieldSpec):
+    """(sdf [M], geo features [M, geo_feature_dim], Psi_G [M, L*F])."""
+    psi_g = encode(params["grid"]["geometry"], _to01(x_n), spec.geometry)
+    out = heads.mlp_apply(params["sdf"], jnp.concatenate([x_n, psi_g], axis=-1),
+                          heads.softplus_beta(spec.softplus_beta))
+    return out[:, 0], out[:, 1:], psi_g
+
+
+def sdf(params: dict, x_n: jax.Array, field_cfg) -> jax.Array:
+    """float32 [M] SDF (normalised units, positive in free space) at x_n float32 [M, 3].
+
+    For meshing and sphere tracing; jit it with field_cfg closed over (or as a FieldSpec).
+    """
+    return _geometry(params, x_n, FieldSpec.from_config(field_cfg))[0]
+
+
+def sdf_and_grad(params: dict, x_n: jax.Array, field_cfg):
+    """(sdf float32 [M], ds/dx_n float32 [M, 3]) — one backward pass for the whole batch."""
+    spec = FieldSpec.from_config(field_cfg)
+    f = lambda x: (lambda s, g, p: (jnp.sum(s), (s, g, p)))(*_geometry(params, x, spec))
+    grad, (s, _, _) = jax.grad(f, has_aux=True)(x_n)
+    return s, grad
+
+
+def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
+          labels: bool = False) -> dict:
+    """Every head at points x_n float32 [M, 3], viewed along dirs_n float32 [M, 3] (any length).
+
+    Returns sdf [M], grad [M, 3] (ds/dx_n), rgb [M, 3] in [0, 1] and, with labels,
+    semantic_logits [M, C + 1] (column = class id), feature [M, D], instance_logits [M, I].
+    """
+    spec = FieldSpec.from_config(field_cfg)
+
+    def geo(x):
+        s, g, p = _geometry(params, x, spec)
+        return jnp.sum(s), (s, g, p)
+
+    grad, (s, _, psi_g) = jax.grad(geo, has_aux=True)(x_n)
+    normal = grad / jnp.maximum(jnp.linalg.norm(grad, axis=-1, keepdims=True), 1e-6)
+    view = dirs_n / jnp.maximum(jnp.linalg.norm(dirs_n, axis=-1, keepdims=True), 1e-12)
+    psi_c = encode(params["grid"]["color"], _to01(x_n), spec.color)
+    h = jnp.concatenate([psi_c, heads.sh_encoding(view, spec.dir_degree), normal], axis=-1)
+    rgb = jax.nn.sigmoid(heads.mlp_apply(params["color"], h, jax.nn.relu))
+    out = {"sdf": s, "grad": grad, "rgb": rgb}
+    if labels:
+        if not has_labels(params):
+            raise ValueError("query(labels=True) needs params with semantic and instance "
+                             "branches (init_field(labels=True) or add_label_branches)")
+        psi_s = encode(params["grid"]["semantic"], _to01(x_n), spec.semantic)
+        sem = heads.mlp_apply(params["semantic"],
+                              jnp.concatenate([psi_s, jax.lax.stop_gradient(psi_g)], axis=-1),
+                              jax.nn.relu)
+        n_cls = sem.shape[-1] - spec.feature_dim
+        out["semantic_logits"] = jnp.concatenate(
+            [jnp.full_like(sem[:, :1], UNKNOWN_LOGIT), sem[:, :n_cls]], axis=-1)
+        out["feature"] = sem[:, n_cls:]
+        psi_i = encode(params["grid"]["instance"], _to01(x_n), spec.instance)
+        out["instance_logits"] = heads.mlp_apply(params["instance"], psi_i, jax.nn.relu)
+    return out
+
+
+def _query_rays(params, rays: Rays, t: jax.Array, spec: FieldSpec, labels: bool) -> dict:
+    """query() at samples t [R, S] of rays; every output reshaped to [R, S, ...]."""
+    r, s = t.shape
+    x = rays.origin[:, None, :] + t[..., None] * rays.direction[:, None, :]
+    d = jnp.broadcast_to(rays.direction[:, None, :], x.shape)
+    q = query(params, x.reshape(r * s, 3), d.reshape(r * s, 3), spec, labels=labels)
+    return {k: v.reshape((r, s) + v.shape[1:]) for k, v in q.items()}
+
+
+def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
+                labels: bool = False, train: bool = False) -> dict:
+    """Volume-render R rays (paper eq. 1 with NeuS alpha); pure and jit-friendly.
+
+    key: sample jitter when train=True (None or train=False: deterministic sample positions).
+    Returns per ray: depth [R] metres z-depth, rgb [R, 3], acc [R] (opacity), normal [R, 3]
+    (composited unit normal, normalised frame = world axes); with labels semantic [R, C + 1]
+    and instance [R, I] (composited softmax probabilities, DETACHED weights) and feature [R, D].
+    Per sample: t [R, S] metres, weights [R, S], sdf [R, S] (normalised), grad [R, S, 3].
+    """
+    spec = FieldSpec.from_config(field_cfg)
+    sp = spec.sampling
+    if not train:
+        key = None
+    k_coarse, k_imp = (None, None) if key is None else jax.random.split(key)
+    xi = render.inv_s(params["xi"]["s0"])
+    t_c = sampling.coarse_samples(rays, k_coarse, sp)
+    q = _query_rays(params, rays, t_c, spec, labels)
+    t = t_c
+    if sp.n_importance:
+        w_c = render.weights_from_alpha(render.neus_alpha(jax.lax.stop_gradient(q["sdf"]),
+                                                          jax.lax.stop_gradient(xi)))
+        t_i = sampling.importance_samples(t_c, w_c, sp.n_importance, k_imp)
+        q_i = _query_rays(params, rays, t_i, spec, labels)
+        t = jnp.concatenate([t_c, t_i], axis=-1)
+        order = jnp.argsort(t, axis=-1)
+        t = jnp.take_along_axis(t, order, axis=-1)
+        q = {k: _take_samples(jnp.concatenate([q[k], q_i[k]], axis=1), order) for k in q}
+    w = render.weights_from_alpha(render.neus_alpha(q["sdf"], xi))
+    normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True), 1e-6)
+    out = {
+        "depth": render.composite_scalar(w, render.interval_midpoints(t)),
+        "rgb": render.composite(w, q["rgb"]),
+        "acc": jnp.sum(w, axis=-1),
+        "normal": render.composite(w, normal),
+        "t": t, "weights": w, "sdf": q["sdf"], "grad": q["grad"],
+    }
+    if labels:
+        w_det = jax.lax.stop_gradient(w)
+        out["semantic"] = render.composite(w_det, jax.nn.softmax(q["semantic_logits"], axis=-1))
+        out["instance"] = render.composite(w_det, jax.nn.softmax(q["instance_logits"], axis=-1))
+        out["feature"] = render.composite(w_det, q["feature"])
+    return out
+
+
+def _take_samples(v: jax.Array, order: jax.Array) -> jax.Array:
+    """v [R, S, ...] reordered along S by order int [R, S]."""
+    idx = order.reshape(order.shape + (1,) * (v.ndim - 2))
+    return jnp.take_along_axis(v, idx, axis=1)
+
+
+# ---- whole images -----------------------------------------------------------------------
+
+IMAGE_KEYS = ("depth", "rgb", "acc", "normal")
+LABEL_KEYS = ("semantic", "instance", "feature")
+
+
+@functools.lru_cache(maxsize=16)
+def _ray_renderer(spec: FieldSpec, labels: bool):
+    keys = IMAGE_KEYS + (LABEL_KEYS if labels else ())
+
+    def run(params, rays):
+        out = render_rays(params, rays, None, spec, labels=labels, train=False)
+        return {k: out[k] for k in keys}
+
+    return jax.jit(run)
+
+
+def ray_renderer(field_cfg, *, labels: bool = False):
+    """A cached, jitted fn(params, rays) -> dict of per-ray outputs (render_rays, eval mode).
+
+    Keys: depth, rgb, acc, normal (+ semantic, instance, feature with labels). One compile per
+    (field, labels, number of rays): call it with a fixed ray count (pad the last chunk).
+    """
+    return _ray_renderer(FieldSpec.from_config(field_cfg), bool(labels))
+
+
+def render_image(params: dict, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
+                 norm, field_cfg, *, labels: bool = False, chunk: int = 4096) -> dict:
+    """Render one view: dict of NumPy arrays [H, W, ...] (keys as render_rays' per-ray outputs).
+
+    K float [3, 3], c2w float [4, 4] OpenCV camera-to-world in metres; norm a SceneNorm.
+    depth is z-depth in metres, rgb in [0, 1], normal in world axes; with labels also
+    semantic [H, W, C + 1] and instance [H, W, I] probabilities and feature [H, W, D].
+    The image is rendered in fixed chunks (the last padded), so any image size and any
+    number of views compile once per (field, labels, chunk).
+    """
+    spec = FieldSpec.from_config(field_cfg)
+    if labels and not has_labels(params):
+        raise ValueError("render_image(labels=True) needs params with label branches")
+    rays = image_rays(K, c2w, height, width, norm.center, float(norm.scale))
+    n = height * width
+    pad = (-n) % chunk
+    padded = Rays(*(jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1), mode="edge")
+                    if a.ndim else a for a in rays))
+    fn = _ray_renderer(spec, bool(labels))
+    parts = []
+    for i in range(0, n + pad, chunk):
+        sl = Rays(padded.origin[i:i + chunk], padded.direction[i:i + chunk],
+                  padded.depth[i:i + chunk], padded.scale)
+        parts.append(fn(params, sl))
+    out = {k: np.concatenate([np.asarray(p[k]) for p in parts])[:n] for k in parts[0]}
+    return {k: v.reshape((height, width) + v.shape[1:]) for k, v in out.items()}

@@ -1,0 +1,92 @@
+"""Losses against float64 NumPy transcriptions of the paper's formulas; masks; eikonal."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, strategies as st
+
+from panrecon_jax.field import losses
+
+N = 64
+TAU, BETA = 0.15, 5.0
+
+
+def sdf_loss_reference(s: np.ndarray, b: np.ndarray, tau: float, beta: float) -> np.ndarray:
+    """Paper: |s - b| if |b| <= tau else max(0, exp(-beta s) - 1, s - b), in float64."""
+    s, b = s.astype(np.float64), b.astype(np.float64)
+    far = np.maximum(np.maximum(0.0, np.exp(-beta * s) - 1.0), s - b)
+    return np.where(np.abs(b) <= tau, np.abs(s - b), far)
+
+
+floats = st.floats(-2.0, 2.0, width=32)
+
+
+@given(st.lists(floats, min_size=N, max_size=N), st.lists(floats, min_size=N, max_size=N))
+def test_sdf_loss_equals_the_paper_formula(s, b):
+    s, b = np.asarray(s, np.float32), np.asarray(b, np.float32)
+    per, near = jax.jit(losses.sdf_loss_terms, static_argnames=("tau", "beta"))(
+        sdf=jnp.asarray(s), b=jnp.asarray(b), tau=TAU, beta=BETA)
+    ref = sdf_loss_reference(s, b, TAU, BETA)
+    np.testing.assert_allclose(per, ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(near, np.abs(b) <= TAU)
+
+
+def test_sdf_loss_means_each_region_over_valid_samples():
+    s = jnp.asarray([0.05, 0.0, -0.5, 1.0, 0.3, 7.0])
+    b = jnp.asarray([0.1, 0.0, 1.0, 0.5, 0.0, 9.0])
+    mask = jnp.asarray([1, 1, 1, 1, 0, 0], bool)
+    near, far = losses.sdf_loss(sdf=s, b=b, mask=mask, tau=TAU, beta=BETA)
+    ref = sdf_loss_reference(np.asarray(s), np.asarray(b), TAU, BETA)
+    np.testing.assert_allclose(near, ref[:2].mean(), rtol=1e-6)
+    np.testing.assert_allclose(far, ref[2:4].mean(), rtol=1e-6)
+    # free space: a negative SDF is penalised, an SDF above the along-ray bound too
+    assert ref[2] > 0 and ref[3] == 0.5
+
+
+def test_masked_entries_do_not_count_even_when_nan():
+    x = jnp.asarray([1.0, 3.0, jnp.nan])
+    assert float(losses.masked_mean(x, jnp.asarray([True, True, False]))) == 2.0
+    assert float(losses.masked_mean(x, jnp.zeros(3, bool))) == 0.0
+
+
+def test_analytic_sphere_gives_zero_eikonal_and_radial_normals():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform(-1, 1, (N, 3)), jnp.float32)
+    sphere = lambda p: jnp.linalg.norm(p, axis=-1) - 0.5
+    g = jax.grad(lambda p: jnp.sum(sphere(p)))(x)
+    assert float(losses.eikonal(grad=g, mask=jnp.ones(N))) < 1e-10
+    radial = np.asarray(x) / np.linalg.norm(np.asarray(x), axis=1, keepdims=True)
+    np.testing.assert_allclose(g, radial, atol=1e-6)
+    # a scaled SDF is not a distance: eikonal sees it
+    g2 = jax.grad(lambda p: jnp.sum(2.0 * sphere(p)))(x)
+    np.testing.assert_allclose(losses.eikonal(grad=g2, mask=jnp.ones(N)), 1.0, rtol=1e-5)
+
+
+def test_eikonal_gradient_is_finite_at_zero_gradient():
+    g = jax.grad(lambda v: losses.eikonal(grad=v, mask=jnp.ones(2)))(jnp.zeros((2, 3)))
+    assert np.isfinite(np.asarray(g)).all()
+
+
+@given(st.lists(st.floats(0.0, 1.0, width=32), min_size=2 * N * 3, max_size=2 * N * 3))
+def test_pixel_losses_match_numpy(vals):
+    v = np.reshape(np.asarray(vals, np.float32), (2, N, 3))
+    mask = np.arange(N) % 3 != 0
+    np.testing.assert_allclose(
+        losses.color_l2(pred=jnp.asarray(v[0]), target=jnp.asarray(v[1]), mask=jnp.asarray(mask)),
+        ((v[0] - v[1]) ** 2).sum(-1)[mask].mean(), rtol=1e-5)
+    np.testing.assert_allclose(
+        losses.depth_l1(pred=jnp.asarray(v[0, :, 0]), target=jnp.asarray(v[1, :, 0]),
+                        mask=jnp.asarray(mask)),
+        np.abs(v[0, :, 0] - v[1, :, 0])[mask].mean(), rtol=1e-5)
+    np.testing.assert_allclose(
+        losses.feature_l2(pred=jnp.asarray(v[0]), target=jnp.asarray(v[1]), mask=jnp.asarray(mask)),
+        ((v[0] - v[1]) ** 2).sum(-1)[mask].mean(), rtol=1e-5)
+
+
+def test_cross_entropy_is_minus_log_of_the_labelled_probability():
+    probs = jnp.asarray([[0.7, 0.2, 0.1], [0.1, 0.1, 0.5], [0.0, 0.0, 0.0]])  # row 3: empty ray
+    labels = jnp.asarray([0, 2, 1])
+    got = losses.cross_entropy(probs=probs, labels=labels, mask=jnp.asarray([True, True, False]))
+    np.testing.assert_allclose(got, -(np.log(0.7) + np.log(0.5)) / 2, rtol=1e-6)
+    empty = losses.cross_entropy(probs=probs, labels=labels, mask=jnp.asarray([False, False, True]))
+    assert np.isfinite(float(empty)) and float(empty) > 10  # floored, not inf

@@ -1,0 +1,203 @@
+"""NeuS alpha, compositing, sampling and the field's ray / image renderer."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from panrecon_jax.config import load_config
+from panrecon_jax.data import camera
+from panrecon_jax.data.scene import SceneNorm
+from panrecon_jax.field import model, render, sampling
+from panrecon_jax.field.rays import Rays, box_exit, camera_rays, image_rays
+from tests.conftest import REPO
+
+R, S = 4, 32
+EXTREME = [0.0, 1e-10, 1.0, 1e10, 1e30, -1e-10, -1.0, -1e10, -1e30]
+TEMPERATURES = [1e-3, 1.0, 54.6, 1e4, 1e10]
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    return load_config(str(REPO / "configs" / "smoke.py"))
+
+
+def neus_alpha_reference(s: np.ndarray, xi: float) -> np.ndarray:
+    """float64 transcription of the paper: max((Phi(s_i) - Phi(s_i+1)) / Phi(s_i), 0)."""
+    phi = 1.0 / (1.0 + np.exp(-xi * s.astype(np.float64)))
+    a = np.maximum((phi[..., :-1] - phi[..., 1:]) / phi[..., :-1], 0.0)
+    return np.concatenate([a, np.zeros_like(a[..., :1])], axis=-1)
+
+
+weights_fn = jax.jit(lambda s, xi: render.weights_from_alpha(render.neus_alpha(s, xi)))
+
+
+@given(st.lists(st.floats(-3.0, 3.0, width=32), min_size=R * S, max_size=R * S),
+       st.floats(0.1, 200.0))
+def test_weights_are_non_negative_and_sum_to_at_most_one(sdf, xi):
+    w = np.asarray(weights_fn(jnp.asarray(np.reshape(sdf, (R, S)), jnp.float32), xi))
+    assert np.all(w >= 0)
+    assert np.all(w.sum(-1) <= 1 + 1e-5)
+
+
+@given(st.lists(st.floats(-0.5, 0.5, width=32), min_size=R * S, max_size=R * S),
+       st.floats(1.0, 50.0))
+def test_alpha_matches_float64_reference(sdf, xi):
+    s = np.reshape(np.asarray(sdf, np.float32), (R, S))
+    got = np.asarray(jax.jit(render.neus_alpha)(jnp.asarray(s), xi))
+    np.testing.assert_allclose(got, neus_alpha_reference(s, xi), atol=1e-5)
+
+
+def test_alpha_and_gradients_are_finite_for_extreme_sdf_and_temperature():
+    vals = np.array(EXTREME, np.float32)
+    # every ordered pair of extreme values as (s_i, s_i+1)
+    pairs = np.stack(np.meshgrid(vals, vals, indexing="ij"), -1).reshape(-1, 2)
+
+    def total(s, xi):
+        w = render.weights_from_alpha(render.neus_alpha(s, xi))
+        return jnp.sum(w * jnp.arange(2.0)[None, :]) + jnp.sum(render.neus_alpha(s, xi))
+
+    grad = jax.jit(jax.grad(total, argnums=(0, 1)))
+    for xi in TEMPERATURES:
+        a = np.asarray(render.neus_alpha(jnp.asarray(pairs), jnp.float32(xi)))
+        assert np.isfinite(a).all() and (a >= 0).all() and (a <= 1).all(), xi
+        gs, gx = grad(jnp.asarray(pairs), jnp.float32(xi))
+        assert np.isfinite(np.asarray(gs)).all() and np.isfinite(float(gx)), xi
+    # and the learned temperature's own clamp
+    for s0 in [-1e30, -10.0, 0.0, 0.4, 10.0, 1e30]:
+        assert np.isfinite(float(render.inv_s(jnp.float32(s0))))
+
+
+def test_sharp_surface_gives_one_hot_weight_and_depth_at_the_crossing():
+    t = np.linspace(0.5, 4.0, S, dtype=np.float32)[None].repeat(R, 0)
+    cross = np.array([1.03, 2.0, 2.71, 3.5], np.float32)
+    sdf = cross[:, None] - t  # positive in front, negative behind
+    w = np.asarray(weights_fn(jnp.asarray(sdf), 1e4))
+    i = np.argmax(t > cross[:, None], axis=1) - 1  # sample just before the crossing
+    np.testing.assert_allclose(w[np.arange(R), i], 1.0, atol=1e-4)
+    assert np.all(w.sum(-1) - w[np.arange(R), i] < 1e-4)
+    depth = np.asarray(render.composite_scalar(jnp.asarray(w),
+                                               render.interval_midpoints(jnp.asarray(t))))
+    spacing = t[0, 1] - t[0, 0]
+    assert np.all(np.abs(depth - cross) <= spacing)
+
+
+def test_composite_is_the_weighted_sum():
+    rng = np.random.default_rng(0)
+    w = rng.uniform(0, 0.05, (R, S)).astype(np.float32)
+    v = rng.normal(size=(R, S, 5)).astype(np.float32)
+    np.testing.assert_allclose(render.composite(jnp.asarray(w), jnp.asarray(v)),
+                               np.einsum("rs,rsc->rc", w, v), rtol=1e-5, atol=1e-6)
+
+
+def test_box_exit_and_camera_rays_follow_the_camera_conventions():
+    o = jnp.zeros((2, 3))
+    d = jnp.asarray([[0.5, 0, 0], [0, -0.25, 0.25]])
+    np.testing.assert_allclose(box_exit(o, d), [2.0, 4.0], rtol=1e-6)
+    K = np.array([[60.0, 0.5, 31.5], [0, 55.0, 23.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    c2w[:3, 3] = [0.3, -0.2, 1.0]
+    depth = np.full((48, 64), 2.0, np.float32)
+    world = camera.backproject(depth, K, c2w)  # [H*W, 3] row-major pixels
+    uv = camera.pixel_grid(48, 64).reshape(-1, 2)
+    center, scale = np.array([0.1, 0.0, 1.5]), 2.5
+    n = uv.shape[0]
+    origin, direction = camera_rays(jnp.asarray(np.tile(K, (n, 1, 1)), jnp.float32),
+                                    jnp.asarray(np.tile(c2w, (n, 1, 1)), jnp.float32),
+                                    jnp.asarray(uv), jnp.asarray(center, jnp.float32),
+                                    jnp.float32(scale))
+    x_n = np.asarray(origin + 2.0 * direction)  # t = z-depth in metres
+    np.testing.assert_allclose(x_n, (world - center) / scale, atol=1e-5)
+
+
+def test_coarse_samples_cover_the_band_and_the_ray(smoke):
+    sp = sampling.SamplingSpec.from_config(smoke.field.sampling)
+    rays = Rays(jnp.zeros((R, 3)), jnp.tile(jnp.asarray([[0.25, 0.0, 0.0]]), (R, 1)),
+                jnp.asarray([1.0, 2.5, 0.0, 0.0]), jnp.float32(2.0))
+    t = np.asarray(jax.jit(sampling.coarse_samples, static_argnums=2)(
+        rays, jax.random.PRNGKey(0), sp))
+    assert t.shape == (R, sp.n_coarse) and np.all(np.diff(t, axis=1) >= 0)
+    far = 4.0  # box exit at x_n = 1
+    assert np.all(t >= sp.near_m - 1e-6) and np.all(t <= far + 1e-5)
+    for r, d in enumerate([1.0, 2.5]):
+        in_band = np.abs(t[r] - d) <= sp.band_m + 1e-6
+        assert in_band.sum() >= sp.n_band
+    # rays without depth spread all their samples over [near, far]
+    assert np.ptp(t[2]) > 0.8 * (far - sp.near_m)
+
+
+def test_importance_samples_follow_the_weights():
+    t = jnp.tile(jnp.linspace(0.0, 3.0, S)[None], (R, 1))
+    w = jnp.zeros((R, S)).at[:, 10].set(1.0)
+    ti = np.asarray(jax.jit(sampling.importance_samples, static_argnums=2)(
+        t, w, 16, jax.random.PRNGKey(1)))
+    lo, hi = float(t[0, 10]), float(t[0, 11])
+    assert ti.shape == (R, 16) and np.all(np.diff(ti, axis=1) >= 0)
+    assert np.mean((ti >= lo) & (ti <= hi)) > 0.9
+
+
+@pytest.fixture(scope="module")
+def field(smoke):
+    """Smoke field with near = 0, so rays without depth sample scale-free ray fractions."""
+    spec = model.FieldSpec.from_config(smoke.field)
+    spec = dataclasses.replace(spec, sampling=dataclasses.replace(spec.sampling, near_m=0.0))
+    params = model.init_field(jax.random.PRNGKey(0), spec, num_classes=5, labels=True)
+    return spec, params, model.ray_renderer(spec, labels=True)
+
+
+CHUNK = 64
+
+
+def test_render_is_invariant_to_scaling_the_ray_direction(field):
+    spec, params, run = field
+    k = 2.5
+    rng = np.random.default_rng(1)
+    o = jnp.asarray(rng.uniform(-0.2, 0.2, (CHUNK, 3)), jnp.float32)
+    d = rng.normal(size=(CHUNK, 3))
+    d = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True) * 0.3, jnp.float32)
+    none = jnp.zeros((CHUNK,), jnp.float32)  # no depth: samples are fractions of [0, far]
+    a = run(params, Rays(o, d, none, jnp.float32(2.0)))
+    b = run(params, Rays(o, d * k, none, jnp.float32(2.0)))
+    for key in ("rgb", "acc", "semantic", "instance", "normal", "feature"):
+        np.testing.assert_allclose(a[key], b[key], atol=2e-5, err_msg=key)
+    np.testing.assert_allclose(a["depth"], b["depth"] * k, rtol=1e-5)
+    assert float(jnp.abs(a["depth"] - a["depth"].mean()).max()) > 0  # not a degenerate field
+
+
+def test_geometric_init_is_an_inside_out_sphere(smoke):
+    spec = dataclasses.replace(model.FieldSpec.from_config(smoke.field), sdf_hidden=128)
+    params = model.init_field(jax.random.PRNGKey(3), spec)
+    rng = np.random.default_rng(2)
+    dirs = rng.normal(size=(64, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    x = jnp.asarray(dirs * rng.uniform(0.1, 0.9, (64, 1)), jnp.float32)
+    s, g = jax.jit(model.sdf_and_grad, static_argnums=2)(params, x, spec)
+    r = np.linalg.norm(np.asarray(x), axis=1)
+    np.testing.assert_allclose(s, spec.sphere_init_radius - r, atol=0.02)
+    cos = np.sum(np.asarray(g) * -dirs, axis=1) / np.linalg.norm(g, axis=1)
+    assert np.median(cos) > 0.9  # normals point inwards, towards free space
+
+
+def test_render_image_pads_chunks_and_matches_render_rays(field):
+    spec, params, run = field
+    K = np.array([[20.0, 0, 8.5], [0, 20.0, 6.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    norm = SceneNorm(np.zeros(3), 2.0, -np.ones(3), np.ones(3))
+    img = model.render_image(params, K, c2w, 13, 17, norm, spec, labels=True, chunk=CHUNK)
+    assert img["depth"].shape == (13, 17) and img["rgb"].shape == (13, 17, 3)
+    assert img["semantic"].shape == (13, 17, 6) and np.isfinite(img["depth"]).all()
+    rays = image_rays(K, c2w, 13, 17, norm.center, norm.scale)
+    sel = np.arange(150, 150 + CHUNK)  # a window across row boundaries and chunk borders
+    direct = run(params, Rays(rays.origin[sel], rays.direction[sel], rays.depth[sel],
+                              rays.scale))
+    np.testing.assert_allclose(img["depth"].reshape(-1)[sel], direct["depth"], rtol=1e-5)
+    np.testing.assert_allclose(img["semantic"].reshape(-1, 6)[sel], direct["semantic"],
+                               atol=1e-6)
+    # row-major pixels: the ray of pixel (row 3, col 5) looks along K^-1 [5, 3, 1]
+    d = np.asarray(rays.direction).reshape(13, 17, 3)[3, 5]
+    expect = camera.camera_dirs(K, np.array([5.0, 3.0])) / norm.scale
+    np.testing.assert_allclose(d, expect, rtol=1e-5)
