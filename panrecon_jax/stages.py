@@ -135,6 +135,10 @@ def run_stage2(r) -> None:
     scene = _train_scene(r)
     assoc = load_association(r.dir)
     _, features = load_perception(r.dir, scene.names)
+    if features is not None and features.shape[-1] != int(r.config.field.feature_dim):
+        raise ValueError(f"config.field.feature_dim={r.config.field.feature_dim} but perception "
+                         f"wrote {features.shape[-1]}-d features "
+                         f"(config.perception.features.pca_dim): set them equal")
     # thing pixels of dropped (unmatched) masks carry instance 0: the step puts no loss there
     data = TrainData.from_scene(scene).with_labels(
         np.stack([f.semantic for f in assoc.associated]),
