@@ -116,6 +116,7 @@ def get_config() -> ml_collections.ConfigDict:
     f.max_instances = 64  # instance slots incl. slot 0 = none
     f.init_s0 = 0.4  # xi = exp(10 s0)
     f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours
+    f.sphere_inside_out = True  # init SDF = r - |x|: cameras inside a room start in free space (ours)
     f.sampling = ml_collections.ConfigDict()
     f.sampling.n_band = 10  # samples in [d - band, d + band]
     f.sampling.band_m = 0.1
