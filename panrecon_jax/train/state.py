@@ -1,0 +1,53 @@
+"""The train state pytree and the optimiser with per-group learning rates.
+
+Groups (by the top-level key of the field params, see field/model.py): 'grid' (hash tables,
+lr_grid), 'xi' (NeuS temperature, lr_xi), everything else = decoders (lr_decoder). Each rate
+decays exponentially to lr_decay_final of itself at the last step. Adam with b2 = 0.99 and
+eps = 1e-15 (Instant-NGP's settings for hash tables, whose rows get sparse gradients).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+GROUPS = ("grid", "decoder", "xi")
+
+
+class TrainState(NamedTuple):
+    """Everything a step changes; a checkpoint is exactly this pytree."""
+
+    params: dict
+    opt_state: optax.OptState
+    step: jax.Array  # int32 [], steps done
+    key: jax.Array  # uint32 [2], the run's base key (the step folds its index in)
+
+
+def param_groups(params: dict) -> dict:
+    """The group name of every leaf, as a pytree of strings shaped like params."""
+    return {k: jax.tree.map(lambda _: (k if k in ("grid", "xi") else "decoder"), v)
+            for k, v in params.items()}
+
+
+def make_optimizer(train_cfg, total_steps: int) -> optax.GradientTransformation:
+    """Adam per group with exponential decay to lr_decay_final at `total_steps`."""
+    final = float(train_cfg.lr_decay_final)
+    if not 0 < final <= 1:
+        raise ValueError(f"config.train.lr_decay_final must be in (0, 1], got {final}")
+    steps = max(int(total_steps), 1)
+    rates = {"grid": float(train_cfg.lr_grid), "decoder": float(train_cfg.lr_decoder),
+             "xi": float(train_cfg.lr_xi)}
+    tx = {g: optax.adam(optax.exponential_decay(lr, transition_steps=steps, decay_rate=final),
+                        b1=0.9, b2=0.99, eps=1e-15)
+          for g, lr in rates.items()}
+    return optax.multi_transform(tx, param_groups)
+
+
+def init_state(params: dict, optimizer: optax.GradientTransformation, seed: int) -> TrainState:
+    """Step 0 state for params (copied, so the caller's arrays survive donation)."""
+    params = jax.tree.map(jnp.array, params)
+    return TrainState(params, optimizer.init(params), jnp.asarray(0, jnp.int32),
+                      jax.random.PRNGKey(int(seed)))

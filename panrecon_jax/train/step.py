@@ -1,0 +1,162 @@
+"""The jitted, donating train step: batch sampling, rendering, losses, gradient and update.
+
+One jit region holds everything; the state is donated; the step's RNG is
+fold_in(state.key, state.step), so a resumed run draws exactly what an uninterrupted one
+does. Learning-rate schedules run on state.step inside optax, never as Python floats.
+Stage 1: depth, SDF (near / far), eikonal, colour. Stage 2 adds semantic, instance and
+feature losses on DETACHED rendering weights (field/model.py), so labels do not bend
+geometry.
+
+SDF-loss units (field/losses.py): the field's normalised SDF is multiplied by the scene
+scale and compared in metres with b = (D - t) * |ray| (along-ray metric distance).
+Samples more than tau behind the observed surface carry no SDF loss (ours): there b is no
+bound on the SDF, and the paper's free-space branch would wrongly push it below b.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from panrecon_jax.field import losses
+from panrecon_jax.field.model import FieldSpec, render_rays, sdf_and_grad
+from panrecon_jax.field.rays import metres_per_t
+from panrecon_jax.field.render import inv_s
+from panrecon_jax.train.batcher import DeviceData, sample_batch
+from panrecon_jax.train.state import TrainState, make_optimizer
+
+TRACES: collections.Counter = collections.Counter()  # traces of the step body, per stage
+LOSS_KEYS = ("depth", "sdf_near", "sdf_far", "eikonal", "color", "semantic", "instance",
+             "feature")
+
+
+def total_steps(config, stage: int) -> int:
+    """config.train.steps when >= 0, else stage1_steps / stage2_steps."""
+    t = config.train
+    if int(t.steps) >= 0:
+        return int(t.steps)
+    return int(t.stage1_steps if stage == 1 else t.stage2_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class StepSpec:
+    """What the step depends on, hashable (a cache key for the compiled step)."""
+
+    field: FieldSpec
+    stage: int
+    batch_rays: int
+    eikonal_samples: int
+    sdf_tau_m: float
+    sdf_beta: float
+    weights: tuple[tuple[str, float], ...]
+    train_json: str  # the whole train group, so the optimiser matches the config exactly
+    total_steps: int
+
+    @classmethod
+    def from_config(cls, config, stage: int) -> "StepSpec":
+        if stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {stage!r}")
+        t = config.train
+        missing = [k for k in LOSS_KEYS if k not in t.weights]
+        if missing:
+            raise ValueError(f"config.train.weights lacks {missing}")
+        return cls(field=FieldSpec.from_config(config.field), stage=stage,
+                   batch_rays=int(t.batch_rays), eikonal_samples=int(t.eikonal_samples),
+                   sdf_tau_m=float(config.field.sdf_tau_m), sdf_beta=float(config.field.sdf_beta),
+                   weights=tuple(sorted((k, float(v)) for k, v in t.weights.items())),
+                   train_json=json.dumps(t.to_dict(), sort_keys=True, default=str),
+                   total_steps=total_steps(config, stage))
+
+
+def instance_targets(semantic: jax.Array, instance: jax.Array,
+                     is_thing: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(slot int32 [R], mask bool [R]) of the instance loss from per-ray labels.
+
+    semantic, instance int [R] (0 = unknown / none); is_thing bool [C + 1]. Stuff of a known
+    class targets slot 0 ("none"); a thing pixel targets its global id; pixels of unknown
+    class, and thing pixels whose mask was dropped (instance 0), carry no instance loss.
+    """
+    known = semantic > 0
+    thing = is_thing[semantic]
+    return jnp.where(thing, instance, 0), known & (~thing | (instance > 0))
+
+
+def _loss_terms(params: dict, data: DeviceData, key: jax.Array, spec: StepSpec) -> dict:
+    k_batch, k_render, k_eik = jax.random.split(key, 3)
+    rays, tgt = sample_batch(data, k_batch, spec.batch_rays)
+    labels = spec.stage == 2
+    out = render_rays(params, rays, k_render, spec.field, labels=labels, train=True)
+    ones = jnp.ones_like(rays.depth)
+    valid = rays.depth > 0
+    terms = {"depth": losses.depth_l1(pred=out["depth"], target=rays.depth, mask=valid),
+             "color": losses.color_l2(pred=out["rgb"], target=tgt["rgb"], mask=ones)}
+    b = (rays.depth[:, None] - out["t"]) * metres_per_t(rays)[:, None]  # metres along the ray
+    sample_mask = valid[:, None] & (b >= -spec.sdf_tau_m)
+    terms["sdf_near"], terms["sdf_far"] = losses.sdf_loss(
+        sdf=out["sdf"] * rays.scale, b=b, mask=sample_mask, tau=spec.sdf_tau_m,
+        beta=spec.sdf_beta)
+    eik = losses.eikonal(grad=out["grad"], mask=jnp.ones_like(out["sdf"]))
+    if spec.eikonal_samples:
+        x = jax.random.uniform(k_eik, (spec.eikonal_samples, 3), jnp.float32, -1.0, 1.0)
+        _, g = sdf_and_grad(params, x, spec.field)
+        eik = 0.5 * (eik + losses.eikonal(grad=g, mask=jnp.ones_like(x[:, 0])))
+    terms["eikonal"] = eik
+    if labels:
+        sem = tgt["semantic"]
+        terms["semantic"] = losses.cross_entropy(probs=out["semantic"], labels=sem, mask=sem > 0)
+        inst, inst_mask = instance_targets(sem, tgt["instance"], data.is_thing)
+        terms["instance"] = losses.cross_entropy(probs=out["instance"], labels=inst,
+                                                 mask=inst_mask)
+        if "feature" in tgt:
+            terms["feature"] = losses.feature_l2(pred=out["feature"], target=tgt["feature"],
+                                                 mask=ones)
+    return terms
+
+
+@functools.lru_cache(maxsize=8)
+def _optimizer(spec: StepSpec):
+    return make_optimizer(ml_collections.ConfigDict(json.loads(spec.train_json)), spec.total_steps)
+
+
+def optimizer_for(config, *, stage: int):
+    """The optimiser the stage's step uses (same object: state and step always agree)."""
+    return _optimizer(StepSpec.from_config(config, stage))
+
+
+@functools.lru_cache(maxsize=8)
+def _build(spec: StepSpec):
+    optimizer = _optimizer(spec)
+    weights = dict(spec.weights)
+
+    def step(state: TrainState, data: DeviceData):
+        TRACES[spec.stage] += 1  # runs only while tracing
+        key = jax.random.fold_in(state.key, state.step)
+
+        def loss_fn(params):
+            terms = _loss_terms(params, data, key, spec)
+            total = sum(weights[k] * v for k, v in terms.items())
+            return total, terms
+
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = jax.tree.map(jnp.add, state.params, updates)
+        metrics = {"loss": loss, **terms, "inv_s": inv_s(params["xi"]["s0"])}
+        return TrainState(params, opt_state, state.step + 1, state.key), metrics
+
+    return jax.jit(step, donate_argnums=(0,))
+
+
+def make_train_step(config, *, stage: int):
+    """The jitted step(state, data: DeviceData) -> (state, metrics) for `stage` (1 or 2).
+
+    The state argument is DONATED (do not reuse it after the call). metrics: dict of float32
+    [] device arrays (loss, each weighted term's raw value, inv_s). Built once per distinct
+    (field, train) config and cached, so repeated calls share one compilation.
+    """
+    return _build(StepSpec.from_config(config, stage))

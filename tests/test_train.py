@@ -1,0 +1,228 @@
+"""Train step, batcher and loop on a tiny analytic box room (one compile per stage)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from panrecon_jax.config import load_config
+from panrecon_jax.data import camera
+from panrecon_jax.data.scene import SceneNorm
+from panrecon_jax.train import loop, step as step_mod
+from panrecon_jax.train.batcher import TrainData, bilinear_features, sample_batch
+from panrecon_jax.train.state import init_state, param_groups
+from tests.conftest import REPO
+
+N, H, W = 4, 24, 32
+HALF = 1.5  # the room is the box [-1.5, 1.5]^3 m, seen from inside
+K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
+
+
+def box_room() -> tuple[TrainData, SceneNorm]:
+    """Frames of a box room: analytic z-depth of the walls and a colour pattern on them."""
+    c2w = np.tile(np.eye(4), (N, 1, 1))
+    for i in range(N):
+        a = i * np.pi / 2
+        c2w[i, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        c2w[i, :3, 3] = [0.1 * i, 0.05, -0.1]
+    uv = camera.pixel_grid(H, W).reshape(-1, 2)
+    d_cam = camera.camera_dirs(K, uv)  # z = 1: the ray parameter is z-depth
+    depth, rgb = [], []
+    for i in range(N):
+        d = d_cam @ c2w[i, :3, :3].T
+        o = c2w[i, :3, 3]
+        t = np.min((np.sign(d) * HALF - o) / np.where(np.abs(d) < 1e-9, 1e-9, d), axis=1)
+        p = o + t[:, None] * d
+        depth.append(t.reshape(H, W))
+        rgb.append((127.5 + 127.5 * np.sin(3.0 * p)).reshape(H, W, 3))
+    data = TrainData(rgb=np.stack(rgb).astype(np.uint8), depth=np.stack(depth).astype(np.float32),
+                     K=np.tile(K, (N, 1, 1)), c2w=c2w, names=[f"f{i}" for i in range(N)])
+    scale = HALF * 1.1
+    return data, SceneNorm(np.zeros(3), scale, -np.full(3, HALF), np.full(3, HALF))
+
+
+def with_labels(data: TrainData, registry) -> TrainData:
+    """Walls (stuff) everywhere, a 'chair' (thing, instance 1 or 2) in a band, some unknown."""
+    sem = np.full((N, H, W), registry.id_of("wall"), np.uint16)
+    inst = np.zeros((N, H, W), np.uint16)
+    sem[:, 8:16, 4:14] = registry.id_of("chair")
+    inst[:, 8:16, 4:14] = 1
+    inst[2:, 8:16, 4:14] = 2
+    sem[:, :3] = 0  # unknown
+    feats = np.random.default_rng(0).normal(size=(N, 2, 3, 8)).astype(np.float16)
+    return data.with_labels(sem, inst, feats)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return box_room()
+
+
+def make_config(**overrides):
+    over = {"train.steps": 40, "train.log_every": 3, "train.ckpt_every": 3}
+    over.update(overrides)
+    return load_config(str(REPO / "configs" / "smoke.py"), over)
+
+
+@pytest.fixture(scope="module")
+def stage1():
+    """The stage-1 step of the test config, built fresh, with the traces it took."""
+    config = make_config()
+    step_mod._build.cache_clear()
+    before = step_mod.TRACES[1]
+    fn = step_mod.make_train_step(config, stage=1)
+    return config, fn, before
+
+
+def fresh_state(config, stage=1):
+    params = loop.initial_params(config, stage)
+    return init_state(params, step_mod.optimizer_for(config, stage=stage), int(config.seed))
+
+
+def test_step_traces_once_over_several_steps(stage1, room):
+    config, fn, before = stage1
+    data, norm = room
+    dev = data.to_device(norm)
+    state = fresh_state(config)
+    for _ in range(4):
+        state, metrics = fn(state, dev)
+    assert step_mod.TRACES[1] - before == 1
+    assert int(state.step) == 4 and fn._cache_size() == 1
+    assert set(metrics) >= {"loss", "depth", "sdf_near", "sdf_far", "eikonal", "color"}
+    assert all(isinstance(v, jax.Array) for v in metrics.values())
+
+
+def test_loss_decreases_on_a_tiny_scene(stage1, room):
+    config, fn, _ = stage1
+    data, norm = room
+    dev = data.to_device(norm)
+    state = fresh_state(config)
+    losses = []
+    for _ in range(40):
+        state, m = fn(state, dev)
+        losses.append(m["loss"])
+    losses = np.asarray(jax.device_get(losses))
+    assert np.isfinite(losses).all()
+    assert losses[-8:].mean() < 0.6 * losses[:4].mean()
+
+
+def test_resume_ends_where_an_uninterrupted_run_ends(stage1, room, tmp_path):
+    config, _, _ = stage1
+    data, norm = room
+    whole = loop.train(config, 1, data, norm, tmp_path / "a", until_step=10, progress=False)
+    loop.train(config, 1, data, norm, tmp_path / "b", until_step=5, progress=False)
+    assert json.loads((tmp_path / "b" / loop.META).read_text())["step"] == 5
+    resumed = loop.train(config, 1, data, norm, tmp_path / "b", until_step=10, progress=False)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    rec = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rec] == [3, 6, 9, 10] and rec[0]["rays_per_s"] > 0
+    loaded = loop.load_params(config, 1, tmp_path / "b")
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_nan_stops_with_the_step_range_and_keeps_the_last_good_checkpoint(stage1, room,
+                                                                           tmp_path):
+    config, _, _ = stage1
+    data, norm = room
+    good = loop.train(config, 1, data, norm, tmp_path, until_step=4, progress=False)
+    bad = TrainData(rgb=data.rgb, depth=data.depth, K=np.full_like(data.K, np.nan),
+                    c2w=data.c2w)
+    with pytest.raises(loop.NonFiniteLoss, match="between step 5 and 6"):
+        loop.train(config, 1, bad, norm, tmp_path, progress=False)
+    assert json.loads((tmp_path / loop.META).read_text())["step"] == 4
+    kept = loop.load_params(config, 1, tmp_path)
+    for a, b in zip(jax.tree.leaves(good), jax.tree.leaves(kept)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_stage2_trains_labels_without_bending_geometry(room):
+    config = make_config(**{f"train.weights.{k}": 0.0
+                            for k in ("depth", "sdf_near", "sdf_far", "eikonal", "color")})
+    from panrecon_jax.config import class_registry
+    registry = class_registry(config)
+    data, norm = room
+    data = with_labels(data, registry)
+    dev = data.to_device(norm, thing_mask=registry.thing_mask(), num_instances=32)
+    state = fresh_state(config, stage=2)
+    before = jax.device_get(state.params)
+    fn = step_mod.make_train_step(config, stage=2)
+    sem_losses = []
+    for _ in range(12):
+        state, m = fn(state, dev)
+        sem_losses.append(float(m["semantic"]))
+    after = jax.device_get(state.params)
+    for name in ("geometry", "color"):
+        np.testing.assert_array_equal(before["grid"][name], after["grid"][name])
+    for a, b in zip(jax.tree.leaves(before["sdf"]), jax.tree.leaves(after["sdf"])):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(before["grid"]["semantic"], after["grid"]["semantic"])
+    assert not np.array_equal(before["instance"][0]["w"], after["instance"][0]["w"])
+    assert np.isfinite([float(m[k]) for k in ("semantic", "instance", "feature")]).all()
+    assert sem_losses[-1] < sem_losses[0]
+
+
+def test_instance_targets_follow_the_label_rules():
+    is_thing = jnp.asarray([False, False, True])  # 0 void, 1 stuff, 2 thing
+    sem = jnp.asarray([0, 1, 2, 2, 1])
+    inst = jnp.asarray([5, 0, 3, 0, 4])
+    slot, mask = step_mod.instance_targets(sem, inst, is_thing)
+    np.testing.assert_array_equal(mask, [False, True, True, False, True])
+    np.testing.assert_array_equal(np.asarray(slot)[np.asarray(mask)], [0, 3, 0])
+
+
+def test_batcher_draws_real_pixels_of_every_frame(room):
+    data, norm = room
+    code = np.zeros_like(data.rgb)
+    code[..., 0] = np.arange(N)[:, None, None] * 60
+    code[..., 1] = np.arange(H)[None, :, None] * 10
+    code[..., 2] = np.arange(W)[None, None, :] * 7
+    coded = TrainData(rgb=code, depth=data.depth, K=data.K, c2w=data.c2w)
+    rays, tgt = jax.jit(sample_batch, static_argnums=2)(coded.to_device(norm),
+                                                       jax.random.PRNGKey(0), 512)
+    rgb = np.rint(np.asarray(tgt["rgb"]) * 255).astype(int)
+    f, v, u = rgb[:, 0] // 60, rgb[:, 1] // 10, rgb[:, 2] // 7
+    assert np.bincount(f, minlength=N).min() > 512 / N * 0.6
+    np.testing.assert_allclose(rays.origin, (data.c2w[f, :3, 3] - norm.center) / norm.scale,
+                               atol=1e-6)
+    np.testing.assert_allclose(tgt["depth"], data.depth[f, v, u])
+    d = np.einsum("rij,rj->ri", data.c2w[f, :3, :3],
+                  camera.camera_dirs(K, np.stack([u, v], -1).astype(float))) / norm.scale
+    np.testing.assert_allclose(rays.direction, d, atol=1e-5)
+
+
+def test_bilinear_features_align_pixel_centres():
+    h, w = 3, 4
+    fmap = np.zeros((1, h, w, 2), np.float32)
+    fmap[0, :, :, 0] = np.arange(w)[None, :]  # feature 0 = low-res column
+    fmap[0, :, :, 1] = np.arange(h)[:, None]
+    u = jnp.asarray([0.0, 15.5, 31.0, 7.5])
+    v = jnp.asarray([0.0, 11.5, 23.0, 5.5])
+    out = np.asarray(bilinear_features(jnp.asarray(fmap), jnp.zeros(4, jnp.int32), u, v, 24, 32))
+    expect_x = np.clip((np.asarray(u) + 0.5) * w / 32 - 0.5, 0, w - 1)
+    expect_y = np.clip((np.asarray(v) + 0.5) * h / 24 - 0.5, 0, h - 1)
+    np.testing.assert_allclose(out, np.stack([expect_x, expect_y], -1), atol=1e-6)
+
+
+def test_param_groups_split_grids_decoders_and_temperature(room):
+    params = loop.initial_params(make_config(), 1)
+    groups = param_groups(params)
+    assert set(jax.tree.leaves(groups["grid"])) == {"grid"}
+    assert set(jax.tree.leaves(groups["sdf"])) == {"decoder"}
+    assert jax.tree.leaves(groups["xi"]) == ["xi"]
+
+
+def test_bad_train_data_is_a_clear_error(room):
+    data, norm = room
+    with pytest.raises(ValueError, match="TrainData.depth must be"):
+        TrainData(rgb=data.rgb, depth=data.depth[:, :5], K=data.K, c2w=data.c2w)
+    with pytest.raises(ValueError, match="TrainData.rgb must be uint8"):
+        TrainData(rgb=data.rgb.astype(np.float32), depth=data.depth, K=data.K, c2w=data.c2w)
+    from panrecon_jax.config import class_registry
+    registry = class_registry(make_config())
+    labelled = with_labels(data, registry)
+    with pytest.raises(ValueError, match="instance slots"):
+        labelled.to_device(norm, thing_mask=registry.thing_mask(), num_instances=2)
