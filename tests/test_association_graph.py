@@ -51,7 +51,7 @@ def _random_observations(rng, s=14, f=6):
         node_semantic=np.zeros((s, 4), np.int64))
 
 
-def _reference_votes(obs, thr, min_lab):
+def _reference_votes(obs, thr, min_lab, out_max):
     """The module docstring's rules, one mask at a time with Python sets."""
     pos, neg = {}, {}
     area = {(f, n): a for f, n, a in zip(obs.vis_frame, obs.vis_node, obs.vis_area)}
@@ -70,20 +70,23 @@ def _reference_votes(obs, thr, min_lab):
         for k in members - {c}:
             e = (min(k, c), max(k, c))
             pos[e] = pos.get(e, 0) + 1
-        outside = {n for (ff, n), ok in lab.items() if ff == f and ok} - set(nodes.tolist())
+        outside = ({n for (ff, n), ok in lab.items() if ff == f and ok}
+                   - set(nodes[u > out_max].tolist()))
         for a_, b_ in itertools.product(members, outside):
             e = (min(a_, b_), max(a_, b_))
             neg[e] = neg.get(e, 0) + 1
     return pos, neg
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_sparse_votes_equal_the_per_mask_definition(seed):
+@pytest.mark.parametrize("seed,out_max", [(0, 0.0), (1, 0.0), (2, 0.1), (3, 0.2)])
+def test_sparse_votes_equal_the_per_mask_definition(seed, out_max):
     obs = _random_observations(np.random.default_rng(seed))
-    v = graph.vote(obs, overlap_threshold=0.3, negative_min_labelled=0.5)
-    pos, neg = _reference_votes(obs, 0.3, 0.5)
+    v = graph.vote(obs, overlap_threshold=0.3, negative_min_labelled=0.5,
+                   outside_max_overlap=out_max)
+    pos, neg = _reference_votes(obs, 0.3, 0.5, out_max)
     got = {(a, b): (p, n) for a, b, p, n in zip(v.edge_a, v.edge_b, v.positive, v.negative)}
     assert set(got) == set(pos) and len(pos) > 0
+    assert any(n > 0 for _, n in got.values())
     for e, (p, n) in got.items():
         assert (p, n) == (pos[e], neg.get(e, 0)), e
 
@@ -149,19 +152,25 @@ def test_two_boxes_side_by_side_are_two_instances(two_boxes, cfg):
         assert not res.instance_ignore[f].any()
 
 
-def test_one_merged_mask_does_not_join_the_boxes(two_boxes, cfg):
+@pytest.mark.parametrize("merged", [(5,), (2, 5, 9)])
+def test_masks_covering_both_in_some_frames_do_not_join_the_boxes(two_boxes, cfg, merged):
     c2w, mesh, K, depth, sem, inst = two_boxes
-    labels = sc.gt_labels(sem, inst, np.random.default_rng(1), merge={5: (1, 2)})
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(1), merge={f: (1, 2) for f in merged})
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
     gt = mesh.vertex_attributes["instance"]
     _check_two_boxes(res, mesh, K, c2w, depth)
-    # The merged frame did vote for edges across the boxes; the other frames' -1s cut them.
+    # The merged frames did vote for edges across the boxes; the other frames' -1s cut them.
     node_gt = np.array([np.bincount(gt[res.segment == i]).argmax()
                         for i in range(res.superpoints.shape[0])])
     g = res.graph
     across = node_gt[g["edge_a"]] * node_gt[g["edge_b"]] == 2
     assert across.any() and (g["positive"][across] >= 1).all()
     assert (g["negative"][across] >= g["positive"][across]).all()
+    if len(merged) > 1:  # +1s from 3 frames pass min_edge_votes: only the -1s separate them
+        assert (g["positive"][across] >= cfg.min_edge_votes).any()
+        no_neg = cfg.copy_and_resolve_references()
+        no_neg.negative_min_labelled = 2.0  # nobody is labelled enough to vote -1
+        assert associate(mesh, K, c2w, depth, labels, sc.CLASSES, no_neg).num_instances == 1
 
 
 def test_random_per_frame_ids_do_not_change_the_result(two_boxes, cfg):
@@ -232,3 +241,16 @@ def test_bad_inputs_name_the_field(two_boxes, cfg):
     bad.method = "dava"
     with pytest.raises(ValueError, match="method"):
         associate(mesh, K, c2w, depth, labels, sc.CLASSES, bad)
+
+
+def test_node_vote_takes_the_majority_id_and_leaves_weak_nodes_out():
+    a = lambda *x: np.asarray(x, np.int64)  # noqa: E731
+    obs = graph.Observations(
+        num_nodes=3, num_frames=2, mask_frame=a(0, 0, 1), mask_local=a(1, 2, 1),
+        mask_class=a(3, 3, 3), mask_score=np.ones(3), hit_mask=a(0, 1, 2, 0),
+        hit_node=a(0, 0, 0, 1), hit_count=a(5, 3, 3, 1), vis_frame=a(0, 1, 0, 0),
+        vis_node=a(0, 0, 1, 2), vis_area=a(9, 4, 20, 7), vis_labelled=a(9, 3, 20, 7),
+        node_semantic=np.zeros((3, 4), np.int64))
+    mask_instance = a(1, 2, 1)  # masks 0 and 2 took id 1, mask 1 took id 2
+    out = matching.vote_nodes(obs, mask_instance, min_share=0.2)
+    np.testing.assert_array_equal(out, [1, 0, 0])  # node 0: 8 px of id 1 vs 3 of id 2

@@ -4,8 +4,12 @@ Graph method (paper, DESIGN section 5): superfaces (association/superfaces.py) -
 renders counted against every frame's masks (graph.observe) -> vote graph and clusters
 (graph.vote, graph.cluster) -> Hungarian 2D/3D matching by IoU (matching.match_masks) ->
 class vote and label rewrite (matching). 3D instances no mask matches are dropped, and ids are
-renumbered 1..N by decreasing vertex count. Tracking baseline: association/tracking.py.
-Both return the same `AssociationResult`.
+renumbered 1..N by decreasing vertex count. The per-vertex output (`node_output`): "vote"
+(default, ours) gives every superface the associated 2D id most of its pixels carry over all
+frames (the graph decides the ids, the masks the extent: thin parts that the clusters cut
+off, e.g. chair legs, come back), "clusters" the graph clusters themselves. The tracking
+baseline (association/tracking.py) ends with the same kind of vote, per vertex, so the two
+differ only in how they associate. Both return the same `AssociationResult`.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from panrecon_jax.association import graph, matching, superfaces, tracking, visi
 from panrecon_jax.perception.labels import FrameLabels
 
 METHODS = ("graph", "tracking")
+NODE_OUTPUTS = ("vote", "clusters")
 
 
 @dataclasses.dataclass
@@ -104,6 +109,9 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     _check_inputs(vertices, K, c2w, depth, labels, rendered_depth)
     thing = np.asarray(classes.thing_mask(), bool)
     tol = float(config_assoc.visibility_tol_m)
+    if str(config_assoc.node_output) not in NODE_OUTPUTS:
+        raise ValueError(f"config.association.node_output must be one of {NODE_OUTPUTS}, "
+                         f"got {config_assoc.node_output!r}")
     stride = int(config_assoc.pixel_stride)
     if stride < 1:
         raise ValueError(f"config.association.pixel_stride must be >= 1, got {stride}")
@@ -142,11 +150,16 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     stats["time_observe_s"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     votes = graph.vote(obs, overlap_threshold=float(config_assoc.overlap_threshold),
-                       negative_min_labelled=float(config_assoc.negative_min_labelled))
+                       negative_min_labelled=float(config_assoc.negative_min_labelled),
+                       outside_max_overlap=float(config_assoc.outside_max_overlap))
     node_inst = graph.cluster(votes, obs.num_nodes,
                               min_member_ratio=float(config_assoc.min_member_ratio),
-                              min_instance_nodes=int(config_assoc.min_instance_nodes))
+                              min_instance_nodes=int(config_assoc.min_instance_nodes),
+                              min_edge_votes=int(config_assoc.min_edge_votes))
     mask_inst = matching.match_masks(obs, node_inst, match_iou=float(config_assoc.match_iou))
+    if config_assoc.node_output == "vote":
+        node_inst = matching.vote_nodes(obs, mask_inst,
+                                        min_share=float(config_assoc.min_member_ratio))
     node_new, cls, associated, ignore = _finish(
         node_inst, mask_inst, obs.mask_frame, obs.mask_local, obs.mask_class,
         obs.mask_score, seg_size.astype(np.float64), labels, thing)
@@ -155,7 +168,8 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     stats["time_graph_match_s"] = time.perf_counter() - t1
     stats.update(superfaces=int(obs.num_nodes), masks=int(obs.mask_frame.size),
                  edges_voted=int(votes.edge_a.size),
-                 edges_kept=int((votes.positive > votes.negative).sum()),
+                 edges_kept=int(((votes.positive > votes.negative)
+                                    & (votes.positive >= int(config_assoc.min_edge_votes))).sum()),
                  clusters=int(node_inst.max(initial=0)), instances=int(cls.shape[0] - 1),
                  masks_matched=int((mask_inst > 0).sum()),
                  time_total_s=time.perf_counter() - t0)

@@ -5,19 +5,24 @@ per-frame id `mask_local[q]` of frame `mask_frame[q]`).
 
 Overlap U_iq = share of node i's projected area in frame f(q) inside mask q, with the area
 counted in pixels of the coverage render (association/visibility.py), so occlusion and the
-image border are accounted for. Votes, after the paper, with two choices of ours:
+image border are accounted for. Votes, after the paper, with choices of ours where it is
+silent or where the simulated Grounded-SAM errors showed the literal rule failing:
 - mask q's centre is argmax_i U_iq (ties: more pixels, then lower node id); every other node
   with U_iq > `overlap_threshold` (a member) gives +1 to its edge with the centre;
-- nodes of the frame outside the mask (U_iq = 0) give -1 to their edges with its members.
-  Ours: the in-mask side is the members, not every node with U > 0, else each boundary pixel
-  a neighbour's mask bleeds onto a superface cancels a vote of that superface's own object;
-  and nodes whose pixels are mostly unknown (semantic 0 and no instance: unprompted or
+- nodes of the frame outside the mask give -1 to their edges with its members. Ours: the
+  in-mask side is the members, not every node with U > 0, and "outside" is
+  U_iq <= `outside_max_overlap` (paper: U = 0): with masks that bleed a few pixels over
+  their borders, the literal rule makes a neighbour's touching superfaces part of the mask
+  (no -1 between two adjacent objects) and cancels the +1s of a superface a neighbour's mask
+  grazes; nodes whose pixels are mostly unknown (semantic 0, no instance: unprompted or
   missed) abstain, since "no label" is no evidence of another object. Stuff pixels vote.
 Only thing masks vote; stuff is one segment and has no instances. The -1 votes are counted
 only on node pairs that received a +1 (others can never be kept), as sparse row products,
 never as the dense outer product of a mask's nodes with the frame's nodes.
-Edges with positive totals are kept; connected components of the thing nodes (member of a
-mask in at least `min_member_ratio` of the frames that label them) are the 3D instances.
+Kept edges: total > 0 (paper) and at least `min_edge_votes` +1s (ours: one frame's mask that
+spills onto a neighbour is not evidence). Connected components of the kept edges among the
+thing nodes (member of a mask in at least `min_member_ratio` of the frames that see and label
+them) are the 3D instances.
 """
 
 from __future__ import annotations
@@ -148,8 +153,8 @@ def _rowdot(x: sp.csr_matrix, y: sp.csr_matrix, a: np.ndarray, b: np.ndarray) ->
     return np.asarray(x[a].multiply(y[b]).sum(axis=1)).reshape(-1).astype(np.int64)
 
 
-def vote(obs: Observations, *, overlap_threshold: float,
-         negative_min_labelled: float) -> Votes:
+def vote(obs: Observations, *, overlap_threshold: float, negative_min_labelled: float,
+         outside_max_overlap: float = 0.0) -> Votes:
     """Sum the +1/-1 votes of every thing mask of every frame (see module docstring)."""
     s, q = obs.num_nodes, obs.mask_frame.shape[0]
     vkey = obs.vis_frame * s + obs.vis_node
@@ -180,8 +185,8 @@ def vote(obs: Observations, *, overlap_threshold: float,
                         shape=(s, f))
     mask_to_frame = sp.csr_matrix((ones(q), (np.arange(q), obs.mask_frame)), shape=(q, f))
     mem_f = (mem @ mask_to_frame).tocsr()  # [S, F] member masks per frame
-    # Z o Lab: node touches mask q (U > 0) and is labelled-visible in q's frame.
-    hit_lab = lab_ok[order][pos_in]
+    # Z o Lab: node overlaps mask q (U > outside_max_overlap) and is labelled-visible there.
+    hit_lab = lab_ok[order][pos_in] & (u > outside_max_overlap)
     touch_lab = sp.csr_matrix((ones(int(hit_lab.sum())),
                                (obs.hit_node[hit_lab], obs.hit_mask[hit_lab])), shape=(s, q))
     # -1 count of (a, b): masks where one is a member and the other labelled-visible outside it.
@@ -193,16 +198,18 @@ def vote(obs: Observations, *, overlap_threshold: float,
 
 
 def cluster(votes: Votes, num_nodes: int, *, min_member_ratio: float,
-            min_instance_nodes: int) -> np.ndarray:
+            min_instance_nodes: int, min_edge_votes: int = 1) -> np.ndarray:
     """3D instance int64 [S] of every node (0 = stuff / unlabelled, 1..N by decreasing size).
 
     Thing nodes are members of a mask in at least `min_member_ratio` of the frames that see and
-    label them; instances are the connected components of the positive edges among them.
+    label them; instances are the connected components of the edges among them whose total
+    is positive and that got at least `min_edge_votes` +1s (one frame is no evidence).
     """
     s = int(num_nodes)
     thing = (votes.member_count > 0) & (
         votes.member_count >= min_member_ratio * np.maximum(votes.labelled_count, 1))
-    keep = (votes.positive > votes.negative) & thing[votes.edge_a] & thing[votes.edge_b]
+    keep = ((votes.positive > votes.negative) & (votes.positive >= min_edge_votes)
+            & thing[votes.edge_a] & thing[votes.edge_b])
     g = sp.coo_matrix((np.ones(int(keep.sum())), (votes.edge_a[keep], votes.edge_b[keep])),
                       shape=(s, s))
     _, comp = csgraph.connected_components(g, directed=False)

@@ -76,6 +76,30 @@ def match_masks(obs: Observations, node_instance: np.ndarray, *, match_iou: floa
     return out
 
 
+def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float) -> np.ndarray:
+    """Instance int64 [S] of each node by the associated 2D ids its pixels carry (ours).
+
+    A node takes the id covering most of its pixels over all frames, if the pixels under
+    matched masks are at least `min_share` of its labelled pixels (else 0: stuff/unlabelled).
+    """
+    s = obs.num_nodes
+    gid = mask_instance[obs.hit_mask]
+    sel = gid > 0
+    n1 = int(mask_instance.max(initial=0)) + 1
+    key, inv = np.unique(obs.hit_node[sel] * n1 + gid[sel], return_inverse=True)
+    count = np.bincount(inv.reshape(-1), weights=obs.hit_count[sel], minlength=key.size)
+    node, ids = key // n1, key % n1
+    srt = np.lexsort((-ids, count, node))
+    last = np.r_[node[srt][1:] != node[srt][:-1], True]
+    out = np.zeros(s, np.int64)
+    total = np.bincount(node, weights=count, minlength=s)
+    labelled = np.bincount(obs.vis_node, weights=obs.vis_labelled, minlength=s)
+    best_node = node[srt][last]
+    ok = total[best_node] >= min_share * np.maximum(labelled[best_node], 1)
+    out[best_node[ok]] = ids[srt][last][ok]
+    return out
+
+
 def instance_classes(mask_instance: np.ndarray, mask_class: np.ndarray, mask_score: np.ndarray,
                      *, num_instances: int, num_classes: int) -> np.ndarray:
     """Class int64 [N + 1] of each instance: score-weighted vote of its masks (0: no masks).

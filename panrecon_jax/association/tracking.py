@@ -37,15 +37,21 @@ def warp_ids(depth_t: np.ndarray, K_t: np.ndarray, c2w_t: np.ndarray, ids_prev: 
     out = np.full(h * w, -1, np.int64)
     d = depth_t.reshape(-1).astype(np.float64)
     valid = np.flatnonzero(d > 0)
-    uv = camera.pixel_grid(h, w).reshape(-1, 2)[valid]
-    pc = camera.camera_dirs(K_t, uv) * d[valid, None]
-    c2w_t = np.asarray(c2w_t, np.float64)
-    world = pc @ c2w_t[:3, :3].T + c2w_t[:3, 3]
-    puv, z = camera.project(world, K_prev, c2w_prev)
-    u = np.floor(puv[:, 0] + 0.5).astype(np.int64)
-    v = np.floor(puv[:, 1] + 0.5).astype(np.int64)
-    inside = (z > 1e-6) & (u >= 0) & (u < wp) & (v >= 0) & (v < hp)
-    pix = np.where(inside, v * wp + u, 0)
+    d = d[valid]
+    uv = np.stack([valid % w, valid // w], 1).astype(np.float64)
+    dirs = camera.camera_dirs(K_t, uv)
+    # frame t camera -> frame t-1 camera in one rigid transform, applied per coordinate (fast).
+    T = np.linalg.inv(np.asarray(c2w_prev, np.float64)) @ np.asarray(c2w_t, np.float64)
+    x, y = dirs[:, 0] * d, dirs[:, 1] * d
+    pc = [T[i, 0] * x + T[i, 1] * y + T[i, 2] * d + T[i, 3] for i in range(3)]
+    z = pc[2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    K_prev = np.asarray(K_prev, np.float64)
+    u = np.floor((K_prev[0, 0] * pc[0] + K_prev[0, 1] * pc[1]) / zs + K_prev[0, 2] + 0.5)
+    v = np.floor((K_prev[1, 0] * pc[0] + K_prev[1, 1] * pc[1]) / zs + K_prev[1, 2] + 0.5)
+    inside = front & (u >= 0) & (u < wp) & (v >= 0) & (v < hp)
+    pix = np.where(inside, v * wp + u, 0).astype(np.int64)
     dp = depth_prev.reshape(-1)[pix]
     ok = inside & (dp > 0) & (np.abs(dp - z) <= tol)
     out[valid[ok]] = ids_prev.reshape(-1)[pix[ok]]

@@ -3,7 +3,8 @@
 A vertex is seen when it projects inside the image, lies in front of the camera and its camera
 depth agrees with the frame's depth within `tol` m (observed depth, rendered depth where the
 sensor has a hole): `panrecon_jax.data.camera.visible`. The coverage render gives each pixel
-the label of the nearest seen vertex in the image when that vertex is close enough to cover it
+the label of the nearest seen vertex in the image (the nearest in depth where several
+project to one pixel) when that vertex is close enough to cover it
 (radius 0.75 x its projected edge spacing + 1 px: the largest gap between vertex projections
 on a regular mesh) and the pixel's depth agrees with the vertex depth within `tol`: a cheap,
 vectorised stand-in for a z-buffer raster of the faces (seen vertices already passed the
@@ -95,8 +96,11 @@ def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m
     out = np.full(h * w, -1, np.int64)
     if pix.size == 0:
         return out.reshape(h, w)
-    # One vertex per pixel: the first in vertex order (all passed the depth test).
-    upix, first = np.unique(pix, return_index=True)
+    # One vertex per pixel: the nearest (a z-buffer over the seen vertices).
+    order = np.lexsort((z, pix))
+    ps = pix[order]
+    head = np.r_[True, ps[1:] != ps[:-1]]
+    upix, first = ps[head], order[head]
     out[upix] = labels[first]
     zimg = np.zeros(h * w)
     zimg[upix] = z[first]
