@@ -164,7 +164,11 @@ def get_config() -> ml_collections.ConfigDict:
     a.min_instance_nodes = 1
     a.min_member_ratio = 0.2  # a node is a thing if in a mask in >= this share of its labelled views (ours)
     a.negative_min_labelled = 0.5  # nodes mostly on unknown pixels cast no -1 votes (ours)
+    a.outside_max_overlap = 0.1  # U at most this counts as outside a mask for -1 votes (ours; paper: 0)
+    a.min_edge_votes = 2  # an edge needs this many +1s besides a positive total (ours; paper: 1)
+    a.node_output = "vote"  # superface ids: vote of the associated 2D ids (ours) | clusters: graph clusters
     a.pixel_stride = 1  # association reads every k-th pixel (ours; 2 for 640x480 speed)
+    a.render_fallback_min_holes = 0.01  # render stage-1 depth where the sensor has holes, if more than this share (ours)
 
     # ---------------- eval ----------------
     c.eval = e = ml_collections.ConfigDict()
