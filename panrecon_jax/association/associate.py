@@ -157,6 +157,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
                               min_instance_nodes=int(config_assoc.min_instance_nodes),
                               min_edge_votes=int(config_assoc.min_edge_votes))
     mask_inst = matching.match_masks(obs, node_inst, match_iou=float(config_assoc.match_iou))
+    stats["clusters"] = int(node_inst.max(initial=0))
     if config_assoc.node_output == "vote":
         node_inst = matching.vote_nodes(obs, mask_inst,
                                         min_share=float(config_assoc.min_member_ratio))
@@ -170,7 +171,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
                  edges_voted=int(votes.edge_a.size),
                  edges_kept=int(((votes.positive > votes.negative)
                                     & (votes.positive >= int(config_assoc.min_edge_votes))).sum()),
-                 clusters=int(node_inst.max(initial=0)), instances=int(cls.shape[0] - 1),
+                 instances=int(cls.shape[0] - 1),
                  masks_matched=int((mask_inst > 0).sum()),
                  time_total_s=time.perf_counter() - t0)
     g = dict(edge_a=votes.edge_a.astype(np.int32), edge_b=votes.edge_b.astype(np.int32),
