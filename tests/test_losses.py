@@ -12,10 +12,13 @@ TAU, BETA = 0.15, 5.0
 
 
 def sdf_loss_reference(s: np.ndarray, b: np.ndarray, tau: float, beta: float) -> np.ndarray:
-    """Paper: |s - b| if |b| <= tau else max(0, exp(-beta s) - 1, s - b), in float64."""
+    """Paper: |s - b| if |b| <= tau else max(0, exp(-beta s) - 1, s - b), in float64.
+
+    tau is compared as the float32 the field uses, so b exactly at the threshold agrees.
+    """
     s, b = s.astype(np.float64), b.astype(np.float64)
     far = np.maximum(np.maximum(0.0, np.exp(-beta * s) - 1.0), s - b)
-    return np.where(np.abs(b) <= tau, np.abs(s - b), far)
+    return np.where(np.abs(b) <= np.float64(np.float32(tau)), np.abs(s - b), far)
 
 
 floats = st.floats(-2.0, 2.0, width=32)
@@ -28,7 +31,7 @@ def test_sdf_loss_equals_the_paper_formula(s, b):
         sdf=jnp.asarray(s), b=jnp.asarray(b), tau=TAU, beta=BETA)
     ref = sdf_loss_reference(s, b, TAU, BETA)
     np.testing.assert_allclose(per, ref, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(near, np.abs(b) <= TAU)
+    np.testing.assert_array_equal(near, np.abs(b) <= np.float32(TAU))
 
 
 def test_sdf_loss_means_each_region_over_valid_samples():

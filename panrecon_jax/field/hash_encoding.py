@@ -2,7 +2,8 @@
 
 Axis conventions: points `x01` float32 [M, 3] in [0, 1]^3 (the field's x_n mapped by
 (x_n + 1) / 2); the table holds every level stacked along its first axis, float32
-[rows, F]; the encoding is float32 [M, L * F], level-major (level 0's F features first).
+[rows, F]; `encode_t` gives the feature-major float32 [L * F, M] the heads consume, and
+`encode` its transpose [M, L * F]; features are level-major (level 0's F features first).
 
 Level l has resolution N_l = floor(N_min * b^l), b = exp((ln N_max - ln N_min) / (L - 1)),
 and (N_l + 1)^3 grid vertices. Coarse levels whose vertices fit the table (T = 2^log2_table
@@ -10,9 +11,10 @@ rows) are stored densely (one row per vertex, no collisions); finer levels hash 
 with Instant-NGP's primes in explicit uint32 arithmetic into T rows. Level sizes are NumPy
 values computed at trace time, so nothing about the layout is traced.
 
-Performance (2-core CPU, measured for the issue): one gather of all 8 corners of all levels
-(level-major [L, 8, M]) beats per-corner or per-level gathers, and the 8-corner weighted
-sum is written as explicit adds because a small-axis `sum` lowers to a slow CPU reduce.
+Performance (2-core CPU): one gather of all 8 corners of all levels, level-major
+[L, 8, M], beats per-corner or per-level gathers and point-major order; the 8-corner
+weighted sum is written as explicit adds because a small-axis `sum` lowers to a slow CPU
+reduce; the result stays feature-major (see encode_t).
 """
 
 from __future__ import annotations
@@ -123,11 +125,15 @@ def _corner_indices(p0: jax.Array, lay: Layout, log2_table: int) -> jax.Array:
     return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=0)
 
 
-def encode(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
-    """Trilinear hash-grid features float32 [M, L * F] of points x01 float32 [M, 3] in [0, 1].
+def encode_t(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
+    """Feature-major hash-grid features float32 [L * F, M] of points x01 float32 [M, 3] in [0, 1].
 
-    Points outside [0, 1]^3 are clamped to the box. Differentiable in `table` and `x01`
-    (the gradient in x01 is what the eikonal loss and the normals need).
+    The layout the MLP heads consume (heads.mlp_apply_parts): every loop over the gathered
+    corners then runs level by level with the points innermost, which keeps each level's
+    table rows cache-resident and the gather, its derivative in x01 and the transposed
+    scatter all sequential in the index array. A point-major [M, L * F] result instead
+    makes XLA fuse a transpose into the gather loop and is 2-3x slower on CPU.
+    Points outside [0, 1]^3 are clamped to the box. Differentiable in `table` and `x01`.
     """
     lay = layout(spec)
     if table.shape != (lay.rows, spec.features):
@@ -136,8 +142,6 @@ def encode(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
     if x01.ndim != 2 or x01.shape[-1] != 3:
         raise ValueError(f"hash encoding points must be [M, 3], got {x01.shape}")
     res = jnp.asarray(lay.resolution, jnp.float32)[:, None, None]
-    # Level-major [L, M, ...]: the gather and its transposed scatter then walk one level's
-    # rows at a time (cache-resident), ~2-3x faster on CPU than point-major order.
     pos = res * jnp.clip(x01, 0.0, 1.0)[None]  # [L, M, 3]
     p0 = jnp.clip(jnp.floor(jax.lax.stop_gradient(pos)), 0.0, res - 1.0)
     frac = pos - p0  # [L, M, 3] in [0, 1]
@@ -147,7 +151,12 @@ def encode(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
     wx, wy, wz = (1.0 - fx, fx), (1.0 - fy, fy), (1.0 - fz, fz)
     out = None
     for i in range(8):  # explicit adds: a small-axis reduce is slow on CPU
-        w = (wx[i & 1] * wy[(i >> 1) & 1] * wz[(i >> 2) & 1])[..., None]
-        term = w * feats[:, i]
+        w = (wx[i & 1] * wy[(i >> 1) & 1] * wz[(i >> 2) & 1])[:, None, :]  # [L, 1, M]
+        term = w * jnp.moveaxis(feats[:, i], -1, 1)  # [L, F, M]
         out = term if out is None else out + term
-    return jnp.transpose(out, (1, 0, 2)).reshape(x01.shape[0], spec.out_dim)
+    return out.reshape(spec.out_dim, x01.shape[0])
+
+
+def encode(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
+    """Point-major features float32 [M, L * F] (level-major within a row); see encode_t."""
+    return encode_t(table, x01, spec).T

@@ -38,6 +38,32 @@ def mlp_apply(layers: Params, x: jax.Array, act: Callable[[jax.Array], jax.Array
     return x
 
 
+def mlp_apply_parts(layers: Params, parts: list[tuple[jax.Array, bool]],
+                    act: Callable[[jax.Array], jax.Array]) -> jax.Array:
+    """mlp_apply on the concatenation of input blocks, without building it.
+
+    parts: (array, feature_major) pairs in input order; a feature-major block is [d, M]
+    (hash_encoding.encode_t) and is contracted on its first axis, so no transpose copy of
+    the encoding is made; a point-major block is [M, d]. Returns float32 [M, out].
+    """
+    first = layers[0]
+    h, row = None, 0
+    for arr, feature_major in parts:
+        d = arr.shape[0] if feature_major else arr.shape[1]
+        w = first["w"][row:row + d]
+        y = (jax.lax.dot_general(arr, w, (((0,), (0,)), ((), ()))) if feature_major
+             else arr @ w)
+        h = y if h is None else h + y
+        row += d
+    if row != first["w"].shape[0]:
+        raise ValueError(f"MLP input blocks have {row} features, the first layer takes "
+                         f"{first['w'].shape[0]}")
+    h = h + first["b"][None, :]
+    if len(layers) == 1:
+        return h
+    return mlp_apply(layers[1:], act(h), act)
+
+
 def softplus_beta(beta: float) -> Callable[[jax.Array], jax.Array]:
     """Softplus(beta x) / beta: a smooth ReLU whose second derivative the eikonal term needs."""
     return lambda x: jax.nn.softplus(beta * x) / beta

@@ -2,7 +2,8 @@
 
 Params are a plain nested dict (no Flax modules):
   {'grid': {'geometry', 'color'[, 'semantic', 'instance']}: hash tables float32 [rows, F],
-   'sdf', 'color'[, 'semantic', 'instance']: MLPs (heads.py), 'xi': {'s0': float32 []}}
+   'sdf', 'color'[, 'instance']: MLPs (heads.py)[, 'semantic': {'distill', 'classify'}: MLPs],
+   'xi': {'s0': float32 []}}
 Stage 1 params hold no semantic / instance entries at all, so they cost nothing.
 
 Points are normalised, x_n in [-1, 1]^3 (SceneNorm); the SDF is in normalised units (metres /
@@ -10,10 +11,18 @@ scale), positive in free space. Heads follow the paper:
   s, geo = h_s([x_n, Psi_G])            (x_n is fed too, so the SDF can start as a sphere)
   n = ds/dx_n
   c = h_c(Psi_C, SH(view dir), n/|n|)   sigmoid, in [0, 1]
-  l_s, v = h_sem(Psi_S, stop_grad(Psi_G))   labels do not bend geometry
+  v = distill(Psi_S, stop_grad(Psi_G))    labels do not bend geometry
+  l_s = classify(v)                     (l_s, v) = h_s(Psi_S, Psi_G), h_s = classify o distill
   l_i = h_ins(Psi_I)                    slot 0 = "none"
 Semantic logits have num_classes + 1 columns so a column index IS the class id; column 0
 (unknown) is pinned at -1e4 and never predicted.
+
+The class logits are a nonlinear function OF the distilled DINO feature v, not a sibling
+output of one layer, because that is what propagates labels: the paper distils the PCA'd
+DINOv2 features "to the intermediate layers of the semantic branch" and "the classifier is
+MLP, and the input is the feature co-supervised by DINOv2 and semantic labels". Points
+unknown in every frame still get v from the feature loss, and the classifier, trained where
+labels exist, maps it to a class. The class gradient flows into v (co-supervision).
 """
 
 from __future__ import annotations
@@ -26,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from panrecon_jax.field import heads, render, sampling
-from panrecon_jax.field.hash_encoding import GridSpec, encode, init_table
+from panrecon_jax.field.hash_encoding import GridSpec, encode_t, init_table
 from panrecon_jax.field.rays import Rays, image_rays
 from panrecon_jax.field.sampling import SamplingSpec
 
@@ -90,9 +99,14 @@ class FieldSpec:
         return (self.color.out_dim + self.dir_degree ** 2 + 3,) + \
             (self.color_hidden,) * self.color_layers + (3,)
 
-    def semantic_dims(self, num_classes: int) -> tuple[int, ...]:
+    def distill_dims(self) -> tuple[int, ...]:
+        """[Psi_S, Psi_G] -> semantic_layers x semantic_hidden -> v (feature_dim)."""
         return (self.semantic.out_dim + self.geometry.out_dim,) + \
-            (self.semantic_hidden,) * self.semantic_layers + (num_classes + self.feature_dim,)
+            (self.semantic_hidden,) * self.semantic_layers + (self.feature_dim,)
+
+    def classifier_dims(self, num_classes: int) -> tuple[int, ...]:
+        """v -> one hidden layer of semantic_hidden -> logits of classes 1..C."""
+        return (self.feature_dim, self.semantic_hidden, num_classes)
 
     def instance_dims(self) -> tuple[int, ...]:
         return (self.instance.out_dim,) + (self.instance_hidden,) * self.instance_layers + \
@@ -148,7 +162,9 @@ def add_label_branches(key: jax.Array, params: dict, field_cfg, *, num_classes: 
     out = {**params, "grid": dict(params["grid"])}
     out["grid"]["semantic"] = init_table(k[0], spec.semantic)
     out["grid"]["instance"] = init_table(k[1], spec.instance)
-    out["semantic"] = heads.mlp_init(k[2], spec.semantic_dims(num_classes))
+    k_dis, k_cls = jax.random.split(k[2])
+    out["semantic"] = {"distill": heads.mlp_init(k_dis, spec.distill_dims()),
+                       "classify": heads.mlp_init(k_cls, spec.classifier_dims(num_classes))}
     out["instance"] = heads.mlp_init(k[3], spec.instance_dims())
     return out
 
@@ -162,10 +178,10 @@ def _to01(x_n: jax.Array) -> jax.Array:
 
 
 def _geometry(params: dict, x_n: jax.Array, spec: FieldSpec):
-    """(sdf [M], geo features [M, geo_feature_dim], Psi_G [M, L*F])."""
-    psi_g = encode(params["grid"]["geometry"], _to01(x_n), spec.geometry)
-    out = heads.mlp_apply(params["sdf"], jnp.concatenate([x_n, psi_g], axis=-1),
-                          heads.softplus_beta(spec.softplus_beta))
+    """(sdf [M], geo features [M, geo_feature_dim], Psi_G feature-major [L*F, M])."""
+    psi_g = encode_t(params["grid"]["geometry"], _to01(x_n), spec.geometry)  # [L*F, M]
+    out = heads.mlp_apply_parts(params["sdf"], [(x_n, False), (psi_g, True)],
+                                heads.softplus_beta(spec.softplus_beta))
     return out[:, 0], out[:, 1:], psi_g
 
 
@@ -201,24 +217,26 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
     grad, (s, _, psi_g) = jax.grad(geo, has_aux=True)(x_n)
     normal = grad / jnp.maximum(jnp.linalg.norm(grad, axis=-1, keepdims=True), 1e-6)
     view = dirs_n / jnp.maximum(jnp.linalg.norm(dirs_n, axis=-1, keepdims=True), 1e-12)
-    psi_c = encode(params["grid"]["color"], _to01(x_n), spec.color)
-    h = jnp.concatenate([psi_c, heads.sh_encoding(view, spec.dir_degree), normal], axis=-1)
-    rgb = jax.nn.sigmoid(heads.mlp_apply(params["color"], h, jax.nn.relu))
+    psi_c = encode_t(params["grid"]["color"], _to01(x_n), spec.color)
+    rgb = jax.nn.sigmoid(heads.mlp_apply_parts(
+        params["color"], [(psi_c, True), (heads.sh_encoding(view, spec.dir_degree), False),
+                          (normal, False)], jax.nn.relu))
     out = {"sdf": s, "grad": grad, "rgb": rgb}
     if labels:
         if not has_labels(params):
             raise ValueError("query(labels=True) needs params with semantic and instance "
                              "branches (init_field(labels=True) or add_label_branches)")
-        psi_s = encode(params["grid"]["semantic"], _to01(x_n), spec.semantic)
-        sem = heads.mlp_apply(params["semantic"],
-                              jnp.concatenate([psi_s, jax.lax.stop_gradient(psi_g)], axis=-1),
-                              jax.nn.relu)
-        n_cls = sem.shape[-1] - spec.feature_dim
+        psi_s = encode_t(params["grid"]["semantic"], _to01(x_n), spec.semantic)
+        feature = heads.mlp_apply_parts(
+            params["semantic"]["distill"],
+            [(psi_s, True), (jax.lax.stop_gradient(psi_g), True)], jax.nn.relu)
+        logits = heads.mlp_apply(params["semantic"]["classify"], feature, jax.nn.relu)
         out["semantic_logits"] = jnp.concatenate(
-            [jnp.full_like(sem[:, :1], UNKNOWN_LOGIT), sem[:, :n_cls]], axis=-1)
-        out["feature"] = sem[:, n_cls:]
-        psi_i = encode(params["grid"]["instance"], _to01(x_n), spec.instance)
-        out["instance_logits"] = heads.mlp_apply(params["instance"], psi_i, jax.nn.relu)
+            [jnp.full_like(logits[:, :1], UNKNOWN_LOGIT), logits], axis=-1)
+        out["feature"] = feature
+        psi_i = encode_t(params["grid"]["instance"], _to01(x_n), spec.instance)
+        out["instance_logits"] = heads.mlp_apply_parts(params["instance"], [(psi_i, True)],
+                                                       jax.nn.relu)
     return out
 
 
