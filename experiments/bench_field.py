@@ -1,0 +1,150 @@
+"""Speed of the stage-1 train step: the CPU default and a fixed reference configuration.
+
+Run:  python experiments/bench_field.py   (prints JSON; experiments/benchmark.py merges it)
+
+Keys: train_samples_per_s, train_rays_per_s, step_s, compile_s (first call), matmul_gflops
+(float32 2048^2 matmul rate measured in the same run), flops_ratio (achieved step FLOP/s /
+matmul FLOP/s), peak_rss_mib, and the same step figures under "reference": geometry and
+colour grids 16 levels x 2 features, T = 2^19, resolution 16 -> 2048; SDF MLP 1 x 128 with a
+15-d feature output; colour MLP 3 x 64; 4096 rays x 64 samples (24 band, 24 uniform, 16
+importance); depth, colour, SDF and eikonal losses.
+
+Step FLOPs are counted from the MLP shapes only (hash-grid gathers are memory-bound and
+not counted): per sample, the SDF MLP runs forward, its input-gradient pass (eikonal /
+normals) and the backward of both (about 2x each), so 6x its forward FLOPs; the colour
+MLP runs forward and backward, 3x. Forward FLOPs of a layer are 2 * in * out.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from panrecon_jax.config import load_config  # noqa: E402
+from panrecon_jax.data import camera  # noqa: E402
+from panrecon_jax.data.scene import SceneNorm  # noqa: E402
+from panrecon_jax.field.heads import mlp_flops  # noqa: E402
+from panrecon_jax.field.model import FieldSpec  # noqa: E402
+from panrecon_jax.train import loop, step as step_mod  # noqa: E402
+from panrecon_jax.train.batcher import TrainData  # noqa: E402
+from panrecon_jax.train.state import init_state  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+REFERENCE = {
+    "field.geometry.levels": 16, "field.geometry.features": 2, "field.geometry.log2_table": 19,
+    "field.geometry.base_res": 16, "field.geometry.max_res": 2048,
+    "field.color.levels": 16, "field.color.features": 2, "field.color.log2_table": 19,
+    "field.color.base_res": 16, "field.color.max_res": 2048,
+    "field.sdf_hidden": 128, "field.sdf_layers": 1, "field.geo_feature_dim": 15,
+    "field.color_hidden": 64, "field.color_layers": 3,
+    "field.sampling.n_band": 24, "field.sampling.n_uniform": 24,
+    "field.sampling.n_importance": 16,
+    "train.batch_rays": 4096, "train.eikonal_samples": 0,
+}
+
+
+def box_room(n: int = 8, height: int = 240, width: int = 320, half: float = 2.0):
+    """Frames from inside a box room (analytic z-depth, patterned walls) and its SceneNorm."""
+    K = np.array([[0.8 * width, 0, width / 2 - 0.5], [0, 0.8 * width, height / 2 - 0.5], [0, 0, 1]])
+    uv = camera.pixel_grid(height, width).reshape(-1, 2)
+    d_cam = camera.camera_dirs(K, uv)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    rgb, depth = [], []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        c2w[i, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        c2w[i, :3, 3] = [0.3 * np.cos(a), 0.1, 0.3 * np.sin(a)]
+        d = d_cam @ c2w[i, :3, :3].T
+        o = c2w[i, :3, 3]
+        t = np.min((np.sign(d) * half - o) / np.where(np.abs(d) < 1e-9, 1e-9, d), axis=1)
+        p = o + t[:, None] * d
+        depth.append(t.reshape(height, width))
+        rgb.append((127.5 + 127.5 * np.sin(4.0 * p)).reshape(height, width, 3))
+    data = TrainData(rgb=np.stack(rgb).astype(np.uint8), depth=np.stack(depth).astype(np.float32),
+                     K=np.tile(K, (n, 1, 1)), c2w=c2w)
+    return data, SceneNorm(np.zeros(3), half * 1.1, -np.full(3, half), np.full(3, half))
+
+
+def matmul_gflops(n: int = 2048, reps: int = 5) -> float:
+    """float32 n x n matmul rate of this machine, GFLOP/s (best of reps)."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    best = min(_timed(lambda: f(a).block_until_ready()) for _ in range(reps))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def step_flops(config) -> float:
+    """Estimated FLOPs of one stage-1 train step (see module docstring)."""
+    spec = FieldSpec.from_config(config.field)
+    samples = int(config.train.batch_rays) * spec.sampling.n_total
+    per = 6 * mlp_flops(spec.sdf_dims()) + 3 * mlp_flops(spec.color_dims())
+    eik = int(config.train.eikonal_samples) * 6 * mlp_flops(spec.sdf_dims())
+    return float(samples * per + eik)
+
+
+def bench_step(config, data, norm, *, steps: int) -> dict:
+    """Compile time and steady-state speed of the stage-1 step of `config`."""
+    step_mod._build.cache_clear()
+    fn = step_mod.make_train_step(config, stage=1)
+    dev = data.to_device(norm)
+    state = init_state(loop.initial_params(config, 1), step_mod.optimizer_for(config, stage=1),
+                       int(config.seed))
+    t0 = time.perf_counter()
+    state, m = fn(state, dev)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    state, m = fn(state, dev)  # one warm step
+    jax.block_until_ready(m)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        state, m = fn(state, dev)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    step_s = float(np.median(times))
+    spec = FieldSpec.from_config(config.field)
+    rays = int(config.train.batch_rays)
+    return {"step_s": step_s, "step_s_min": float(min(times)), "compile_s": compile_s,
+            "train_rays_per_s": rays / step_s,
+            "train_samples_per_s": rays * spec.sampling.n_total / step_s,
+            "step_gflop": step_flops(config) / 1e9,
+            "loss_finite": bool(np.isfinite(float(m["loss"])))}
+
+
+def run_field_benchmarks(*, steps: int = 5) -> dict:
+    """All field benchmark figures as a dict (see module docstring)."""
+    data, norm = box_room()
+    default = load_config(str(CONFIGS / "base.py"))
+    out = bench_step(default, data, norm, steps=steps)
+    reference = bench_step(load_config(str(CONFIGS / "base.py"), REFERENCE), data, norm,
+                           steps=steps)
+    gflops = matmul_gflops()
+    for d in (out, reference):
+        d["flops_ratio"] = d["step_gflop"] / d["step_s"] / gflops
+    out["matmul_gflops"] = gflops
+    out["reference"] = reference
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["note"] = ("2 shared CPU cores: other jobs may run at the same time; compare ratios "
+                   "within one run")
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(run_field_benchmarks(), indent=2))
