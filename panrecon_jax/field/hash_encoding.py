@@ -125,6 +125,17 @@ def _corner_indices(p0: jax.Array, lay: Layout, log2_table: int) -> jax.Array:
     return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=0)
 
 
+def _materialize(x: jax.Array) -> jax.Array:
+    """x [M, 3] through an exact identity matmul, so XLA computes the points once.
+
+    XLA CPU fuses a gather's elementwise producers into the gather loop and recomputes them
+    for every corner and feature (for importance samples: the whole inverse-CDF search).
+    A dot is never fused into that loop, so its output is materialised (~10% on the step).
+    """
+    return jax.lax.dot_general(x, jnp.eye(3, dtype=x.dtype), (((1,), (0,)), ((), ())),
+                               precision=jax.lax.Precision.HIGHEST)
+
+
 def encode_t(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
     """Feature-major hash-grid features float32 [L * F, M] of points x01 float32 [M, 3] in [0, 1].
 
@@ -142,7 +153,7 @@ def encode_t(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
     if x01.ndim != 2 or x01.shape[-1] != 3:
         raise ValueError(f"hash encoding points must be [M, 3], got {x01.shape}")
     res = jnp.asarray(lay.resolution, jnp.float32)[:, None, None]
-    pos = res * jnp.clip(x01, 0.0, 1.0)[None]  # [L, M, 3]
+    pos = res * _materialize(jnp.clip(x01, 0.0, 1.0))[None]  # [L, M, 3]
     p0 = jnp.clip(jnp.floor(jax.lax.stop_gradient(pos)), 0.0, res - 1.0)
     frac = pos - p0  # [L, M, 3] in [0, 1]
     idx = _corner_indices(p0.astype(jnp.int32), lay, spec.log2_table)  # [L, 8, M]
