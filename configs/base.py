@@ -167,6 +167,7 @@ def get_config() -> ml_collections.ConfigDict:
     a.outside_max_overlap = 0.1  # U at most this counts as outside a mask for -1 votes (ours; paper: 0)
     a.min_edge_votes = 2  # an edge needs this many +1s besides a positive total (ours; paper: 1)
     a.node_output = "vote"  # superface ids: vote of the associated 2D ids (ours) | clusters: graph clusters
+    a.vote_min_share = 0.2  # the voted id must cover this share of a superface's labelled pixels (ours)
     a.pixel_stride = 1  # association reads every k-th pixel (ours; 1 is fast enough at 640x480)
     a.render_fallback_min_holes = 0.01  # render stage-1 depth where the sensor has holes, if more than this share (ours)
 

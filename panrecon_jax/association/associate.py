@@ -160,7 +160,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     stats["clusters"] = int(node_inst.max(initial=0))
     if config_assoc.node_output == "vote":
         node_inst = matching.vote_nodes(obs, mask_inst,
-                                        min_share=float(config_assoc.min_member_ratio))
+                                        min_share=float(config_assoc.vote_min_share))
     node_new, cls, associated, ignore = _finish(
         node_inst, mask_inst, obs.mask_frame, obs.mask_local, obs.mask_class,
         obs.mask_score, seg_size.astype(np.float64), labels, thing)

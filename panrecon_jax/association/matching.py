@@ -79,8 +79,8 @@ def match_masks(obs: Observations, node_instance: np.ndarray, *, match_iou: floa
 def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float) -> np.ndarray:
     """Instance int64 [S] of each node by the associated 2D ids its pixels carry (ours).
 
-    A node takes the id covering most of its pixels over all frames, if the pixels under
-    matched masks are at least `min_share` of its labelled pixels (else 0: stuff/unlabelled).
+    A node takes the id covering most of its pixels over all frames, if that id covers at
+    least `min_share` of its labelled pixels (else 0: stuff/unlabelled).
     """
     s = obs.num_nodes
     gid = mask_instance[obs.hit_mask]
@@ -92,10 +92,9 @@ def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float
     srt = np.lexsort((-ids, count, node))
     last = np.r_[node[srt][1:] != node[srt][:-1], True]
     out = np.zeros(s, np.int64)
-    total = np.bincount(node, weights=count, minlength=s)
     labelled = np.bincount(obs.vis_node, weights=obs.vis_labelled, minlength=s)
     best_node = node[srt][last]
-    ok = total[best_node] >= min_share * np.maximum(labelled[best_node], 1)
+    ok = count[srt][last] >= min_share * np.maximum(labelled[best_node], 1)
     out[best_node[ok]] = ids[srt][last][ok]
     return out
 
