@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from panrecon_jax.association import associate  # noqa: E402
-from panrecon_jax.config import class_registry, load_config, set_key  # noqa: E402
+from panrecon_jax.config import class_registry, load_config  # noqa: E402
 from panrecon_jax.data.synthetic import make_synthetic_scene  # noqa: E402
 from panrecon_jax.evaluation.labels3d import mesh_label_metrics  # noqa: E402
 from panrecon_jax.evaluation.panoptic import panoptic_quality  # noqa: E402
