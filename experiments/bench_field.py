@@ -2,7 +2,8 @@
 
 Run:  python experiments/bench_field.py   (prints JSON; experiments/benchmark.py merges it)
 
-Keys: train_samples_per_s, train_rays_per_s, step_s, compile_s (first call), matmul_gflops
+Keys: train_samples_per_s, train_rays_per_s, step_s (median wall), step_cpu_s (median
+CPU-seconds of this process, steadier than wall time on a shared machine), compile_s (first call), matmul_gflops
 (float32 2048^2 matmul rate measured in the same run), flops_ratio (achieved step FLOP/s /
 matmul FLOP/s), peak_rss_mib, and the same step figures under "reference": geometry and
 colour grids 16 levels x 2 features, T = 2^19, resolution 16 -> 2048; SDF MLP 1 x 128 with a
@@ -112,16 +113,18 @@ def bench_step(config, data, norm, *, steps: int) -> dict:
     compile_s = time.perf_counter() - t0
     state, m = fn(state, dev)  # one warm step
     jax.block_until_ready(m)
-    times = []
+    times, cpu = [], []
     for _ in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         state, m = fn(state, dev)
-        jax.block_until_ready(m)
+        jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     step_s = float(np.median(times))
     spec = FieldSpec.from_config(config.field)
     rays = int(config.train.batch_rays)
     return {"step_s": step_s, "step_s_min": float(min(times)), "compile_s": compile_s,
+            "step_cpu_s": float(np.median(cpu)),  # CPU-seconds: less sensitive to other jobs
             "train_rays_per_s": rays / step_s,
             "train_samples_per_s": rays * spec.sampling.n_total / step_s,
             "step_gflop": step_flops(config) / 1e9,

@@ -28,6 +28,7 @@ def main(argv):
     import jax
     import numpy as np
 
+    from panrecon_jax.data.scene import SceneNorm
     from panrecon_jax.data.synthetic import make_synthetic_scene
     from panrecon_jax.evaluation.mesh import mesh_metrics
     from panrecon_jax.field.model import FieldSpec, sdf
@@ -46,8 +47,13 @@ def main(argv):
     train_s = time.perf_counter() - t0
     spec = FieldSpec.from_config(config.field)
     sdf_fn = jax.jit(lambda p, x: sdf(p, x, spec))
+    # The depth box has the room's walls ON its faces; marching cubes needs the SDF's sign
+    # change inside the grid, so the extraction box is padded by 3% (the field's own box is
+    # 10% larger, so the padded grid still lies inside it).
+    pad = 0.03 * float((norm.bounds_max - norm.bounds_min).max())
+    mesh_norm = SceneNorm(norm.center, norm.scale, norm.bounds_min - pad, norm.bounds_max + pad)
     t1 = time.perf_counter()
-    mesh = extract_mesh(sdf_fn, norm, resolution=int(config.geometry.mesh_resolution),
+    mesh = extract_mesh(sdf_fn, mesh_norm, resolution=int(config.geometry.mesh_resolution),
                         chunk=int(config.geometry.chunk),
                         min_fragment_frac=float(config.geometry.min_fragment_frac), params=params)
     mesh_s = time.perf_counter() - t1

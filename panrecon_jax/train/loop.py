@@ -119,13 +119,17 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     ckpt_every = max(int(config.train.ckpt_every), 1)
     batch = int(config.train.batch_rays)
     metrics_path = workdir_stage / "metrics.jsonl"
-    last_good, window, t_window = start, [], time.perf_counter()
+    last_good, window, t_window, timed = start, [], time.perf_counter(), 0
     bar = tqdm(total=total, initial=start, desc=f"stage {stage}", disable=not progress,
                dynamic_ncols=True)
     try:
         for step in range(start + 1, end + 1):
             state, metrics = step_fn(state, device_data)
             window.append(metrics)
+            if step == start + 1:  # the first call compiles: keep it out of rays/s
+                jax.block_until_ready(metrics)
+                t_window, timed = time.perf_counter(), -1
+            timed += 1
             due_ckpt = step % ckpt_every == 0 or step == end
             if step % log_every == 0 or due_ckpt:
                 records = jax.device_get(window)
@@ -138,14 +142,14 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                         f"{step} (first seen at step {bad}); the last good checkpoint in "
                         f"{workdir_stage / CKPT} is kept")
                 mean = {k: float(np.mean([r[k] for r in records])) for k in records[0]}
-                rate = batch * len(records) / max(now - t_window, 1e-9)
+                rate = batch * timed / max(now - t_window, 1e-9) if timed > 0 else 0.0
                 rec = {"step": step, **mean, "rays_per_s": rate}
                 wd.append_jsonl(metrics_path, rec)
                 bar.set_postfix({k: f"{mean[k]:.3g}" for k in ("loss", "depth", "color",
                                                                  "sdf_near", "eikonal")
                                  if k in mean} | {"rays/s": f"{rate:.0f}"}, refresh=False)
                 bar.update(step - last_good)
-                last_good, window, t_window = step, [], time.perf_counter()
+                last_good, window, t_window, timed = step, [], time.perf_counter(), 0
                 if due_ckpt:
                     save_checkpoint(workdir_stage, state)
     finally:
