@@ -67,6 +67,7 @@ class FieldSpec:
     init_s0: float
     sphere_init_radius: float
     sphere_inside_out: bool
+    semantic_feature_grad: float = 0.0
 
     @classmethod
     def from_config(cls, cfg) -> "FieldSpec":
@@ -87,7 +88,8 @@ class FieldSpec:
                 instance_layers=int(cfg.instance_layers), feature_dim=int(cfg.feature_dim),
                 max_instances=int(cfg.max_instances), init_s0=float(cfg.init_s0),
                 sphere_init_radius=float(cfg.sphere_init_radius),
-                sphere_inside_out=bool(cfg.get("sphere_inside_out", True)))
+                sphere_inside_out=bool(cfg.get("sphere_inside_out", True)),
+                semantic_feature_grad=float(cfg.get("semantic_feature_grad", 0.0)))
         except (AttributeError, KeyError) as e:
             raise ValueError(f"config.field is missing a key: {e}") from None
 
@@ -230,7 +232,8 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
         feature = heads.mlp_apply_parts(
             params["semantic"]["distill"],
             [(psi_s, True), (jax.lax.stop_gradient(psi_g), True)], jax.nn.relu)
-        logits = heads.mlp_apply(params["semantic"]["classify"], feature, jax.nn.relu)
+        logits = heads.mlp_apply(params["semantic"]["classify"],
+                                 scale_grad(feature, spec.semantic_feature_grad), jax.nn.relu)
         out["semantic_logits"] = jnp.concatenate(
             [jnp.full_like(logits[:, :1], UNKNOWN_LOGIT), logits], axis=-1)
         out["feature"] = feature
@@ -238,6 +241,14 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
         out["instance_logits"] = heads.mlp_apply_parts(params["instance"], [(psi_i, True)],
                                                        jax.nn.relu)
     return out
+
+
+def scale_grad(x: jax.Array, factor: float) -> jax.Array:
+    """x in the forward pass; its gradient times `factor` (0: stop_gradient, 1: identity)."""
+    if factor == 1.0:
+        return x
+    x_stop = jax.lax.stop_gradient(x)
+    return x_stop if factor == 0.0 else x_stop + factor * (x - x_stop)
 
 
 def _query_rays(params, rays: Rays, t: jax.Array, spec: FieldSpec, labels: bool) -> dict:
