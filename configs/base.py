@@ -93,10 +93,12 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- field ----------------
     c.field = f = ml_collections.ConfigDict()
-    f.geometry = ml_collections.ConfigDict(dict(levels=16, features=2, log2_table=19,
+    # CPU defaults (ours): T = 2^18 geometry rows (PR++: 2^22); the colour volume is coarser
+    # (12 levels to 512, 2^17 rows): the per-step Adam / scatter cost scales with table rows
+    f.geometry = ml_collections.ConfigDict(dict(levels=16, features=2, log2_table=18,
                                                 base_res=16, max_res=2048))
-    f.color = ml_collections.ConfigDict(dict(levels=16, features=2, log2_table=19,
-                                             base_res=16, max_res=2048))
+    f.color = ml_collections.ConfigDict(dict(levels=12, features=2, log2_table=17,
+                                             base_res=16, max_res=512))
     f.semantic = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=19,
                                                 base_res=16, max_res=1024))
     f.instance = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=19,
@@ -129,10 +131,10 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- train ----------------
     c.train = t = ml_collections.ConfigDict()
-    t.stage1_steps = 1500
+    t.stage1_steps = 400  # ours: room -> Chamfer-L1 1.9 cm, F@5cm 0.96 (experiments/stage1_room.py)
     t.stage2_steps = 1500
     t.steps = -1  # if >= 0, overrides the step count of every stage (quick runs)
-    t.batch_rays = 1024
+    t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2
     t.lr_decoder = 2e-4 * 10  # ours: PR++ hard-codes 2e-4 for 20k+ steps; short CPU runs need more
     t.lr_xi = 1e-3
