@@ -115,6 +115,7 @@ def get_config() -> ml_collections.ConfigDict:
     f.instance_hidden = 128
     f.instance_layers = 1
     f.feature_dim = 64  # distilled DINO feature (PCA dimension)
+    f.semantic_feature_grad = 0.0  # class-loss gradient share into v (paper: co-supervised = 1; 0 propagates, experiments/label_propagation.py) (ours)
     f.max_instances = 64  # instance slots incl. slot 0 = none
     f.init_s0 = 0.4  # xi = exp(10 s0)
     f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours
@@ -132,7 +133,7 @@ def get_config() -> ml_collections.ConfigDict:
     # ---------------- train ----------------
     c.train = t = ml_collections.ConfigDict()
     t.stage1_steps = 400  # ours: room -> Chamfer-L1 1.9 cm, F@5cm 0.96 (experiments/stage1_room.py)
-    t.stage2_steps = 1500
+    t.stage2_steps = 300  # ours: labels on the stage-1 geometry; keeps the default run near 10 min on 2 cores
     t.steps = -1  # if >= 0, overrides the step count of every stage (quick runs)
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2
