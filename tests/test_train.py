@@ -140,8 +140,11 @@ def test_nan_stops_with_the_step_range_and_keeps_the_last_good_checkpoint(stage1
 
 
 def test_stage2_trains_labels_without_bending_geometry(room):
+    # geometry losses off, so any change of geometry params could only come from labels;
+    # no importance samples: half the graph to compile (stage 1's test covers that path)
     config = make_config(**{f"train.weights.{k}": 0.0
-                            for k in ("depth", "sdf_near", "sdf_far", "eikonal", "color")})
+                            for k in ("depth", "sdf_near", "sdf_far", "eikonal", "color")},
+                         **{"field.sampling.n_importance": 0})
     from panrecon_jax.config import class_registry
     registry = class_registry(config)
     data, norm = room
