@@ -152,7 +152,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.geometry = g = ml_collections.ConfigDict()
     g.mesh_resolution = 256  # marching-cubes grid along the longest axis
     g.chunk = 65536  # points per SDF query chunk (fixed, no recompiles)
-    g.min_fragment_frac = 0.01  # drop connected pieces with fewer faces than this share
+    g.min_fragment_frac = 0.002  # drop pieces with fewer faces than this share of the largest (0.01 dropped the hanging lamp)
+    g.box_pad_frac = 0.03  # pad the meshing box by this share of its extent: walls lie on the depth box (ours)
     g.block = 4  # cells per coarse block edge (even) of the coarse-to-fine grid (ours)
     g.coarse_margin = 1.5  # refine blocks with |sdf(centre)| <= this many half diagonals (ours)
 

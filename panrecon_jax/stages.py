@@ -37,12 +37,17 @@ def run_perception(r) -> None:
 
 # ---- stage 1 ----------------------------------------------------------------------------
 def _mesh_of(r, params) -> "trimesh.Trimesh":  # noqa: F821
+    from panrecon_jax.data.scene import SceneNorm
     from panrecon_jax.field.model import FieldSpec
     from panrecon_jax.geometry.mesh import extract_mesh
 
     g = r.config.geometry
     spec = FieldSpec.from_config(r.config.field)
-    return extract_mesh(_sdf_fn(spec), r.norm, resolution=int(g.mesh_resolution),
+    # walls and floors lie on the faces of the depth box: pad it so marching cubes sees both
+    # sides of them (the field's own box is 10 % larger, so the padded grid stays inside it)
+    pad = float(g.box_pad_frac) * float((r.norm.bounds_max - r.norm.bounds_min).max())
+    box = SceneNorm(r.norm.center, r.norm.scale, r.norm.bounds_min - pad, r.norm.bounds_max + pad)
+    return extract_mesh(_sdf_fn(spec), box, resolution=int(g.mesh_resolution),
                         chunk=int(g.chunk), min_fragment_frac=float(g.min_fragment_frac),
                         block=int(g.block), margin=float(g.coarse_margin), params=params)
 
