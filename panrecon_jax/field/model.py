@@ -22,7 +22,11 @@ output of one layer, because that is what propagates labels: the paper distils t
 DINOv2 features "to the intermediate layers of the semantic branch" and "the classifier is
 MLP, and the input is the feature co-supervised by DINOv2 and semantic labels". Points
 unknown in every frame still get v from the feature loss, and the classifier, trained where
-labels exist, maps it to a class. The class gradient flows into v (co-supervision).
+labels exist, maps it to a class. How much of the class gradient reaches v is
+field.semantic_feature_grad: 1 is the paper's co-supervision; the default 0 trains the
+classifier on detached v, because co-supervision lets the class loss write a label code
+into v where labels exist, which never-labelled points lack (on the synthetic room with
+chairs hidden in half the room: experiments/label_propagation.py).
 """
 
 from __future__ import annotations
