@@ -136,9 +136,10 @@ def test_propagated_labels_beat_nearest_known_label_filling(tmp_path):
     speed. The simulated DINOv2 (default noise) uses a 4 px patch: 14 px scaled from the base
     config's 320 px frames to these 80 px ones, so the feature grid (15 x 20) is the base one;
     with 14 px patches an 80x60 frame has 5 x 6 cells and a chair is a fraction of one cell.
-    Scored on every 2nd row and column of the training views' east half. Measured (noisy,
-    shared CPU): hidden-chair accuracy 0.55 propagated vs 0.14 nearest-known, chair IoU 0.51
-    vs 0.14; experiments/label_propagation.py runs the same at 160x120 and 320x240.
+    Scored on every 2nd row and column of the training views' east half. Measured:
+    hidden-chair accuracy 0.55 propagated vs 0.14 nearest-known, chair IoU 0.51 vs 0.14
+    (about 35 s on 2 shared cores); experiments/label_propagation.py runs the same at
+    160x120 and 320x240.
     """
     config = load_config(SMOKE, E2E)
     scene = make_synthetic_scene(config)
