@@ -273,7 +273,9 @@ def write_report(workdir: str | os.PathLike, metrics: Mapping[str, Any],
     if figures:
         lines += ["## Figures", ""]
         for caption, path in figures.items():
-            path = Path(path) if Path(path).is_absolute() else workdir / path
+            path = Path(path)
+            if not path.is_absolute() and not path.is_file():  # relative to the workdir
+                path = workdir / path
             if not path.is_file():
                 raise FileNotFoundError(f"figure {caption!r}: {path} does not exist")
             link = Path(os.path.relpath(path.resolve(), eval_dir.resolve())).as_posix()
