@@ -178,6 +178,9 @@ def get_config() -> ml_collections.ConfigDict:
     # ---------------- eval ----------------
     c.eval = e = ml_collections.ConfigDict()
     e.protocol = "panoptic_lifting"  # panoptic_lifting | authors
+    # how test views are rendered (ours): surface = heads at the sphere-traced surface, the
+    # export's own test renders (re-rendered if missing or scaled); volume = composited as trained
+    e.render = "surface"
     e.mesh_samples = 200_000
     e.fscore_threshold_m = 0.05
     e.cull_margin_m = 0.05  # mesh points up to this far behind observed depth count as seen (ours)
@@ -187,6 +190,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.export = x = ml_collections.ConfigDict()
     x.render_scale = 1.0
     x.path_frames = 24  # novel views along a smooth path
+    x.path_scale = 0.5  # path views at this share of the test-view size (ours: they are for looking at)
     x.glb = True
 
     # ---------------- pipeline ----------------

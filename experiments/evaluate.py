@@ -1,6 +1,7 @@
 """Re-evaluate an existing run: python experiments/evaluate.py --workdir runs/synthetic_room.
 
-Writes eval/metrics.json, eval/report.md and figures again (e.g. with --protocol=authors).
+Writes eval/metrics.json, eval/report.md and figures again (e.g. with --protocol=authors
+or --render=volume).
 """
 
 import json
@@ -15,13 +16,16 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Run folder written by reconstru
                                required=True)
 _PROTOCOL = flags.DEFINE_enum("protocol", None, ["panoptic_lifting", "authors"],
                               "PQ^s protocol (default: the run's config).")
+_RENDER = flags.DEFINE_enum("render", None, ["surface", "volume"],
+                            "How test views are rendered (default: the run's config).")
 
 
 def main(argv):
     del argv
     from panrecon_jax import pipeline
 
-    metrics = pipeline.evaluate(_WORKDIR.value, protocol=_PROTOCOL.value)
+    metrics = pipeline.evaluate(_WORKDIR.value, protocol=_PROTOCOL.value,
+                                 render=_RENDER.value)
     print(json.dumps(metrics, indent=2))
 
 

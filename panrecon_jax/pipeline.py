@@ -161,12 +161,14 @@ def load_run_config(workdir: str | Path) -> ml_collections.ConfigDict:
     return config
 
 
-def evaluate(workdir: str | Path, *, protocol: str | None = None,
+def evaluate(workdir: str | Path, *, protocol: str | None = None, render: str | None = None,
              log: Callable[[str], None] = print) -> dict:
     """Re-run the eval stage of an existing run (needs its stage2 and export outputs)."""
     config = load_run_config(workdir)
     if protocol:
         config.eval.protocol = protocol
+    if render or "render" not in config.eval:  # runs from before the switch were volume-rendered
+        config.eval.render = render or "volume"
     r = Run(config, log=log)
     for stage in ("stage2", "export"):
         if not r.is_complete(stage):

@@ -186,6 +186,39 @@ def _depth_range(scene) -> tuple[float, float]:
 
 
 # ---- eval -------------------------------------------------------------------------------
+def _test_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
+    """Per test view 'rgb', 'semantic', 'instance' from the final field, as config.eval.render."""
+    from panrecon_jax.geometry.views import label_images, surface_render_fn
+
+    how = str(r.config.eval.render)
+    if how == "volume":
+        return [label_images(params, test.K[i], test.c2w[i], test.height, test.width, r.norm,
+                             r.config.field, thing) for i in range(test.num_frames)]
+    if how != "surface":
+        raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")
+    render_fn, out = None, []
+    for i, name in enumerate(test.names):
+        pred = _read_test_render(r.path("export", "renders"), name, test.height, test.width)
+        if pred is None:  # export skipped, scaled, or files removed: trace the view here
+            render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing)
+            pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
+        out.append(pred)
+    return out
+
+
+def _read_test_render(folder, name: str, height: int, width: int) -> dict | None:
+    """The export's full-size render of test view `name` (None if missing or another size)."""
+    paths = {k: folder / f"{name}_{k}.png" for k in ("rgb", "semantic_id", "instance_id")}
+    if not all(p.is_file() for p in paths.values()):
+        return None
+    img = {k: wd.read_image(p, unchanged=k != "rgb") for k, p in paths.items()}
+    if any(a.shape[:2] != (height, width) for a in img.values()):
+        return None
+    return {"rgb": img["rgb"].astype(np.float32) / 255.0,
+            "semantic": img["semantic_id"].astype(np.int32),
+            "instance": img["instance_id"].astype(np.int32)}
+
+
 PERCENT_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "mesh_miou", "mesh_mcov")
 
 
@@ -198,7 +231,6 @@ def run_eval(r) -> None:
     from panrecon_jax.export.figures import up_from_cameras
     from panrecon_jax.export.meshes import read_labelled_ply
     from panrecon_jax.export.report import make_figures, write_report
-    from panrecon_jax.geometry.views import label_images
     from panrecon_jax.train import loop
 
     protocol = str(r.config.eval.protocol)
@@ -208,7 +240,7 @@ def run_eval(r) -> None:
     import trimesh
 
     mesh = trimesh.Trimesh(ply["vertices"], ply["faces"], process=False)
-    metrics: dict = {"protocol": protocol}
+    metrics: dict = {"protocol": protocol, "render": str(r.config.eval.render)}
     details: dict = {}
     geo = _mesh_metrics(r, mesh)
     if geo is not None:
@@ -217,8 +249,7 @@ def run_eval(r) -> None:
     comparisons = {}
     if test.num_frames and test.has_labels:
         remap = r.classes.remap_table(test.classes)
-        preds = [label_images(params, test.K[i], test.c2w[i], test.height, test.width, r.norm,
-                              r.config.field, thing) for i in range(test.num_frames)]
+        preds = _test_predictions(r, params, test, thing)
         pred_sem = np.stack([p["semantic"] for p in preds])
         pred_ins = np.stack([p["instance"] for p in preds])
         gt_sem = remap[np.asarray(test.semantic[:], np.int64)]

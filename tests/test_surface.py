@@ -82,3 +82,30 @@ def test_jitted_trace_compiles_once_for_new_ray_values():
     n = len(traces)
     f(*_rays(rng, 32))
     assert n > 0 and len(traces) == n
+
+
+def test_compacted_rounds_trace_the_same_surface_as_one_march():
+    """views.trace_rays (rounds on the still-marching rays only) == trace_surface on a field."""
+    from pathlib import Path
+
+    from panrecon_jax.config import load_config
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import trace_rays
+
+    cfg = load_config(str(Path(__file__).resolve().parents[1] / "configs" / "smoke.py"))
+    spec = model.FieldSpec.from_config(cfg.field)
+    params = model.init_field(jax.random.PRNGKey(0), spec)  # inside-out sphere of radius 0.5
+    rng = np.random.default_rng(4)
+    n = 300  # not a multiple of the chunk: padding is exercised
+    o = rng.uniform(-0.2, 0.2, size=(n, 3)).astype(np.float32)
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    far = np.full(n, 1.5, np.float32)
+    far[:20] = 0.1  # some rays end before the surface: they must miss
+    ref = jax.jit(lambda o, d: trace_surface(lambda x: model.sdf(params, x, spec), o, d,
+                                             near=0.0, far=far, n_steps=30))(o, d)
+    out = trace_rays(params, spec, o, d, 0.0, far, n_steps=30, round_steps=7, chunk=128)
+    np.testing.assert_array_equal(out.hit, np.asarray(ref.hit))
+    assert out.hit[20:].mean() > 0.9 and not out.hit[:20].any()
+    np.testing.assert_allclose(out.t, np.asarray(ref.t), atol=1e-4)
+    r = np.linalg.norm(out.points[out.hit], axis=1)
+    np.testing.assert_allclose(r, 0.5, atol=0.05)  # the init is a sphere up to grid noise

@@ -46,7 +46,8 @@ def write_exports(workdir: str | os.PathLike, classes: ClassRegistry,
       (default the mesh vertices);
     render_fn: see renders.py; views: 'K' [N, 3, 3] or [3, 3], 'c2w' [N, 4, 4], 'names' [N],
       'height', 'width' of the test views rendered at config.export.render_scale, whose poses
-      also key the novel-view path of config.export.path_frames views; optional
+      also key the novel-view path of config.export.path_frames views (rendered at
+      config.export.path_scale of the test-view size); optional
       'depth_range' (near, far) m for every depth colour map;
     up: world up [3] for the GLB (default none: the world frame as is).
     """
@@ -105,7 +106,9 @@ def _render_views(folder: Path, render_fn: renders.RenderFn, views: Mapping,
                                     depth_range=depth_range)
     n_path = int(export_cfg.path_frames)
     if n_path > 0:
-        written.update(renders.write_path_renders(folder, render_fn, Ks[0], path_keys(c2w),
-                                                  n_path, h, w, classes,
+        path_scale = float(export_cfg.get("path_scale", 1.0))
+        k_path, h_path, w_path = renders.scaled_camera(Ks[0], h, w, path_scale)
+        written.update(renders.write_path_renders(folder, render_fn, k_path, path_keys(c2w),
+                                                  n_path, h_path, w_path, classes,
                                                   depth_range=depth_range))
     return [p for kinds in written.values() for p in kinds.values()]

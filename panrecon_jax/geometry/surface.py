@@ -31,32 +31,89 @@ class SurfaceHits:
     points: jax.Array  # float32 [R, 3], o + t d
 
 
-def _bracket(sdf_fn: SdfFn, origins, dirs, near, far, *, n_steps, min_step, step_scale):
-    """Sphere-trace every ray; (lo, hi, s_lo, found) around the first sign change."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MarchState:
+    """Per-ray sphere-tracing state, float32 / bool [R]; a ray freezes once it has a bracket."""
+
+    t: jax.Array  # current ray parameter
+    s: jax.Array  # SDF at t
+    lo: jax.Array  # bracket [lo, hi] around the first sign change (valid where found)
+    hi: jax.Array
+    s_lo: jax.Array  # SDF at lo (its sign orients the bisection)
+    found: jax.Array
+
+    def done(self, far: jax.Array) -> jax.Array:
+        """bool [R]: the ray needs no more march steps (bracketed, or at far)."""
+        return self.found | (self.t >= far)
+
+
+def _sdf_along(sdf_fn: SdfFn, origins, dirs, t):
+    return jnp.reshape(sdf_fn(origins + t[:, None] * dirs), t.shape)
+
+
+def march_init(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array,
+               near: jax.Array) -> MarchState:
+    """The state of rays origins, dirs float [R, 3] at t = near float [R]."""
+    s0 = _sdf_along(sdf_fn, origins, dirs, near)
+    return MarchState(t=near, s=s0, lo=near, hi=near, s_lo=jnp.ones_like(s0), found=s0 == 0)
+
+
+def march(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
+          far: jax.Array, min_step: jax.Array, *, n_steps: int,
+          step_scale: float = 1.0) -> MarchState:
+    """n_steps sphere-tracing steps of max(step_scale |sdf| / |d|, min_step), resumable.
+
+    Running k steps and then m more equals running k + m steps, so a caller may drop the
+    rays that are done between calls (views.py does, to skip converged rays).
+    """
     inv_len = 1.0 / jnp.linalg.norm(dirs, axis=-1)
 
-    def at(t):
-        return jnp.reshape(sdf_fn(origins + t[:, None] * dirs), t.shape)
+    def body(st: MarchState, _):
+        step = jnp.maximum(step_scale * jnp.abs(st.s) * inv_len, min_step)
+        t_new = jnp.minimum(st.t + step, far)
+        s_new = _sdf_along(sdf_fn, origins, dirs, t_new)
+        cross = ~st.found & (st.t < far) & (jnp.sign(s_new) != jnp.sign(st.s))
+        found = st.found | cross
+        return MarchState(t=jnp.where(found, st.t, t_new), s=jnp.where(found, st.s, s_new),
+                          lo=jnp.where(cross, st.t, st.lo), hi=jnp.where(cross, t_new, st.hi),
+                          s_lo=jnp.where(cross, st.s, st.s_lo), found=found), None
 
-    def body(carry, _):
-        t, s, lo, hi, s_lo, found = carry
-        step = jnp.maximum(step_scale * jnp.abs(s) * inv_len, min_step)
-        t_new = jnp.minimum(t + step, far)
-        s_new = at(t_new)
-        cross = ~found & (t < far) & (jnp.sign(s_new) != jnp.sign(s))
-        lo = jnp.where(cross, t, lo)
-        hi = jnp.where(cross, t_new, hi)
-        s_lo = jnp.where(cross, s, s_lo)
-        found = found | cross
-        t = jnp.where(found, t, t_new)
-        s = jnp.where(found, s, s_new)
-        return (t, s, lo, hi, s_lo, found), None
+    state, _ = jax.lax.scan(body, state, None, length=n_steps)
+    return state
 
-    s0 = at(near)
-    on_surface = s0 == 0
-    init = (near, s0, near, near, jnp.ones_like(s0), on_surface)
-    (_, _, lo, hi, s_lo, found), _ = jax.lax.scan(body, init, None, length=n_steps)
-    return lo, hi, s_lo, found
+
+def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
+           far: jax.Array, *, tol: float = 1e-5, max_bisect: int = 40) -> SurfaceHits:
+    """Bisect (optimistix) each bracketed ray to its zero; unbracketed rays miss at far."""
+    found = state.found
+    # missed rays get the empty bracket [far, far] with the linear residual t - far,
+    # so bisection stops on them at once
+    lo = jnp.where(found, state.lo, far)
+    hi = jnp.where(found, state.hi, far)
+    side = -jnp.sign(jnp.where(state.s_lo == 0, 1.0, state.s_lo))  # makes g(lo) <= 0 <= g(hi)
+
+    def residual(t, args):
+        o, d, sgn, ok, anchor = args
+        g = sgn * jnp.reshape(sdf_fn((o + t * d)[None, :]), ())
+        return jnp.where(ok, g, t - anchor)
+
+    solver = optx.Bisection(rtol=0.0, atol=tol, flip=False)
+
+    def solve(o, d, sgn, ok, a, b):
+        sol = optx.root_find(residual, solver, 0.5 * (a + b), args=(o, d, sgn, ok, b),
+                             options=dict(lower=a, upper=b), max_steps=max_bisect,
+                             throw=False)
+        return sol.value
+
+    t = jax.vmap(solve)(origins, dirs, side, found, lo, hi)
+    t = jnp.where(found, jnp.clip(t, lo, hi), far)
+    return SurfaceHits(t=t, hit=found, points=origins + t[:, None] * dirs)
+
+
+def default_min_step(near, far, n_steps: int):
+    """The smallest march step that still reaches far within n_steps."""
+    return (far - near) / n_steps
 
 
 def trace_surface(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, *, near, far,
@@ -77,29 +134,8 @@ def trace_surface(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, *, near, f
     near = jnp.broadcast_to(jnp.asarray(near, jnp.float32), (r,))
     far = jnp.broadcast_to(jnp.asarray(far, jnp.float32), (r,))
     if min_step is None:
-        min_step = (far - near) / n_steps
+        min_step = default_min_step(near, far, n_steps)
     min_step = jnp.broadcast_to(jnp.asarray(min_step, jnp.float32), (r,))
-    lo, hi, s_lo, found = _bracket(sdf_fn, origins, dirs, near, far, n_steps=n_steps,
-                                   min_step=min_step, step_scale=step_scale)
-    # missed rays get the empty bracket [far, far] with the linear residual t - far,
-    # so bisection stops on them at once
-    lo = jnp.where(found, lo, far)
-    hi = jnp.where(found, hi, far)
-    side = -jnp.sign(jnp.where(s_lo == 0, 1.0, s_lo))  # makes g(lo) <= 0 <= g(hi)
-
-    def residual(t, args):
-        o, d, sgn, ok, anchor = args
-        g = sgn * jnp.reshape(sdf_fn((o + t * d)[None, :]), ())
-        return jnp.where(ok, g, t - anchor)
-
-    solver = optx.Bisection(rtol=0.0, atol=tol, flip=False)
-
-    def solve(o, d, sgn, ok, a, b):
-        sol = optx.root_find(residual, solver, 0.5 * (a + b), args=(o, d, sgn, ok, b),
-                             options=dict(lower=a, upper=b), max_steps=max_bisect,
-                             throw=False)
-        return sol.value
-
-    t = jax.vmap(solve)(origins, dirs, side, found, lo, hi)
-    t = jnp.where(found, jnp.clip(t, lo, hi), far)
-    return SurfaceHits(t=t, hit=found, points=origins + t[:, None] * dirs)
+    state = march(sdf_fn, origins, dirs, march_init(sdf_fn, origins, dirs, near), far, min_step,
+                  n_steps=n_steps, step_scale=step_scale)
+    return refine(sdf_fn, origins, dirs, state, far, tol=tol, max_bisect=max_bisect)

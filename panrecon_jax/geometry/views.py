@@ -19,7 +19,9 @@ from panrecon_jax.data import camera
 from panrecon_jax.data.scene import SceneNorm
 from panrecon_jax.field import model
 from panrecon_jax.field.model import FieldSpec
-from panrecon_jax.geometry.surface import trace_surface
+from panrecon_jax.field.rays import box_exit
+from panrecon_jax.geometry.surface import (SurfaceHits, default_min_step, march, march_init,
+                                           refine)
 
 
 def panoptic_from_probs(semantic: np.ndarray, instance: np.ndarray | None,
@@ -90,13 +92,77 @@ def label_images(params: dict, K: np.ndarray, c2w: np.ndarray, height: int, widt
 
 
 @functools.lru_cache(maxsize=8)
-def _tracer(spec: FieldSpec, n_steps: int):
-    def run(params, origins, dirs, near, far):
-        hits = trace_surface(lambda x: model.sdf(params, x, spec), origins, dirs, near=near,
-                             far=far, n_steps=n_steps)
-        return hits.t, hits.hit, hits.points
+def _trace_fns(spec: FieldSpec, round_steps: int, tol: float):
+    """Jitted (init, march round_steps, refine) of the field's SDF; params are arguments."""
+    def sdf_of(params):
+        return lambda x: model.sdf(params, x, spec)
 
-    return jax.jit(run)
+    init = jax.jit(lambda params, o, d, near: march_init(sdf_of(params), o, d, near))
+    step = jax.jit(lambda params, o, d, st, far, min_step: march(
+        sdf_of(params), o, d, st, far, min_step, n_steps=round_steps))
+    fin = jax.jit(lambda params, o, d, st, far: refine(sdf_of(params), o, d, st, far, tol=tol))
+    return init, step, fin
+
+
+def _in_chunks(fn, idx: np.ndarray, chunk: int, *rows):
+    """fn(*[r[sel] for r in rows]) over idx in fixed-size chunks (few shapes, no recompiles).
+
+    rows: pytrees of host arrays [R, ...]; returns the outputs for idx, concatenated.
+    """
+    small = max(chunk // 8, 1)
+    outs, i = [], 0
+    while i < len(idx):
+        size = chunk if len(idx) - i > chunk // 2 else small
+        sel = idx[i:i + size]
+        padded = np.concatenate([sel, np.full(size - len(sel), sel[0])])
+        args = [jax.tree.map(lambda a: a[padded], r) for r in rows]
+        out = jax.device_get(fn(*args))
+        outs.append(jax.tree.map(lambda a: a[:len(sel)], out))
+        i += size
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndarray,
+               near: float, far: np.ndarray, *, n_steps: int = 96, round_steps: int = 12,
+               chunk: int = 8192, tol: float = 1e-5) -> SurfaceHits:
+    """First surface of the field along rays (normalised origins, dirs float [R, 3], far [R]).
+
+    The same march as geometry.surface.trace_surface with n_steps, but run in rounds of
+    round_steps on the rays still marching only (host-side compaction): converged rays stop
+    costing SDF queries, which is most of them after a few rounds. Returns host arrays.
+    """
+    init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
+    origins = np.asarray(origins, np.float32)
+    dirs = np.asarray(dirs, np.float32)
+    far = np.asarray(far, np.float32)
+    near_a = np.full(len(origins), near, np.float32)
+    min_step = np.asarray(default_min_step(near_a, far, n_steps), np.float32)
+    everything = np.arange(len(origins))
+    if not len(origins):
+        z = np.zeros(0, np.float32)
+        return SurfaceHits(t=z, hit=z.astype(bool), points=np.zeros((0, 3), np.float32))
+    state = _in_chunks(lambda o, d, n: init(params, o, d, n), everything, chunk,
+                       origins, dirs, near_a)
+    for _ in range(-(-int(n_steps) // int(round_steps))):
+        active = np.flatnonzero(~(state.found | (state.t >= far)))
+        if not len(active):
+            break
+        sub = _in_chunks(lambda o, d, st, f, m: step(params, o, d, st, f, m), active, chunk,
+                         origins, dirs, state, far, min_step)
+        state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
+    t = far.copy()
+    found = np.flatnonzero(state.found)
+    if len(found):  # bisect the bracketed rays only; the rest miss at far
+        t[found] = _in_chunks(lambda o, d, st, f: fin(params, o, d, st, f).t, found, chunk,
+                              origins, dirs, state, far)
+    return SurfaceHits(t=t, hit=np.asarray(state.found),
+                       points=origins + t[:, None] * dirs)
+
+
+def _put(full: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.array(full)
+    out[idx] = values
+    return out
 
 
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
@@ -107,7 +173,6 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
     labelled field (stage 2), otherwise only rgb and depth are returned.
     """
     spec = FieldSpec.from_config(field_cfg)
-    tracer = _tracer(spec, n_steps)
     labels = model.has_labels(params)
 
     def render(K, c2w, height, width):
@@ -115,16 +180,12 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
         origin = (np.asarray(c2w, np.float64)[:3, 3] - norm.center) / norm.scale
         n = len(uv)
-        pad = (-n) % chunk
-        dirs = np.concatenate([d_world / norm.scale, np.tile(d_world[:1] / norm.scale, (pad, 1))])
-        far = _box_exit(origin, dirs)
-        ts, hits, pts = [], [], []
-        for i in range(0, n + pad, chunk):
-            o = jnp.broadcast_to(jnp.asarray(origin, jnp.float32), (chunk, 3))
-            t, hit, p = tracer(params, o, jnp.asarray(dirs[i:i + chunk], jnp.float32),
-                               jnp.float32(near_m), jnp.asarray(far[i:i + chunk], jnp.float32))
-            ts.append(np.asarray(t)); hits.append(np.asarray(hit)); pts.append(np.asarray(p))
-        t, hit, p = (np.concatenate(a)[:n] for a in (ts, hits, pts))
+        dirs = d_world / norm.scale
+        far = np.asarray(box_exit(jnp.asarray(origin, jnp.float32)[None],
+                                  jnp.asarray(dirs, jnp.float32)))
+        hits = trace_rays(params, spec, np.broadcast_to(origin, (n, 3)), dirs, near_m, far,
+                          n_steps=n_steps, chunk=chunk)
+        t, hit, p = hits.t, hits.hit, hits.points
         world = norm.to_world(p[hit])
         q = query_points(params, world, norm, spec, view_dirs=d_world[hit], labels=labels)
         rgb = np.zeros((n, 3), np.float32)
@@ -139,11 +200,3 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         return out
 
     return render
-
-
-def _box_exit(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """t [R] where rays from origin [3] along dirs [R, 3] leave the [-1, 1]^3 box."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / np.where(np.abs(dirs) > 1e-12, dirs, 1e-12)
-    t_hi = np.maximum((1.0 - origin) * inv, (-1.0 - origin) * inv)
-    return np.clip(t_hi.min(axis=1), 1e-3, None)
