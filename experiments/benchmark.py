@@ -18,6 +18,9 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from panrecon_jax.allocator import fast_malloc_library  # noqa: E402
 SECTIONS = {
     "field": ("bench_field", "run_field_benchmarks", {}),
     "geometry": ("bench_geometry", "run_geometry_benchmarks", {"resolutions": (256,)}),
@@ -32,10 +35,9 @@ def run_section(name: str) -> dict:
             f"from {module} import {fn}\n"
             f"print('@@JSON@@' + json.dumps({fn}(**{kwargs!r})))")
     env = dict(os.environ)
-    for lib in ("/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4",
-                "/usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4"):
-        if Path(lib).exists() and "LD_PRELOAD" not in env:
-            env["LD_PRELOAD"] = lib  # 1.4-1.5x on the step where present; correct without
+    lib = fast_malloc_library()
+    if lib and "LD_PRELOAD" not in env:
+        env["LD_PRELOAD"] = lib  # 1.4-1.5x on the step where present; correct without
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           cwd=HERE.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("@@JSON@@")]
