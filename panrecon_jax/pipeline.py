@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -79,6 +80,16 @@ def _stage_fns() -> dict[str, Callable[[Run], None]]:
     return {name: getattr(stages, f"run_{name}") for name in STAGES}
 
 
+def _clear_training_state(r: Run, stage: str) -> None:
+    """Drop a stage's checkpoint and metrics log, so a recomputed stage starts over.
+
+    An incomplete stage with nothing recomputed before it keeps them: that is a killed run,
+    which resumes from its last checkpoint.
+    """
+    shutil.rmtree(r.path(stage, "ckpt"), ignore_errors=True)
+    r.path(stage, "metrics.jsonl").unlink(missing_ok=True)
+
+
 def _write_config(run: Run) -> None:
     resolved = config_to_dict(run.config)
     path = run.path("config.json")
@@ -113,6 +124,8 @@ def run(config: ml_collections.ConfigDict, *, log: Callable[[str], None] = print
             log(f"[{i + 1}/{len(STAGES)}] {stage}: complete, skipped "
                 f"({r.stage_seconds(stage) or 0:.1f} s when it ran)")
         else:
+            if stage in rerun or invalidated:  # recompute from scratch: no stale checkpoint
+                _clear_training_state(r, stage)
             if r.marker(stage).exists():
                 r.marker(stage).unlink()
             invalidated = True  # later stages depend on this one's outputs

@@ -81,3 +81,27 @@ def test_bad_stage_names_are_errors():
         pipeline.run(load_config("configs/smoke.py", {"pipeline.stop_after": "stage3"}))
     with pytest.raises(ValueError, match="rerun"):
         pipeline.run(load_config("configs/smoke.py", {"pipeline.rerun": "stage1,bogus"}))
+
+
+def test_rerun_starts_a_stage_over_but_a_killed_stage_resumes(tmp_path, monkeypatch):
+    """A recomputed stage loses its checkpoint; an incomplete one (killed run) keeps it."""
+    seen = {}
+
+    def fake(stage):
+        def fn(r):
+            ckpt = r.path(stage, "ckpt", "state.msgpack")
+            seen[stage] = ckpt.exists()
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            ckpt.write_bytes(b"x")
+        return fn
+
+    monkeypatch.setattr(pipeline, "_stage_fns", lambda: {s: fake(s) for s in pipeline.STAGES})
+    monkeypatch.setattr(pipeline, "_print_summary", lambda *a, **k: None)
+    config = load_config("configs/smoke.py", {"workdir": str(tmp_path), "pipeline.stop_after": "stage2"})
+    pipeline.run(config, log=lambda m: None)
+    (tmp_path / "stage2" / "stage.json").unlink()  # stage 2 "killed": checkpoint, no marker
+    pipeline.run(config, log=lambda m: None)
+    assert seen["stage2"]  # resumed from its checkpoint
+    config.pipeline.rerun = "association"
+    pipeline.run(config, log=lambda m: None)
+    assert not seen["association"] and not seen["stage2"]  # both started over

@@ -229,3 +229,13 @@ def test_bad_train_data_is_a_clear_error(room):
     labelled = with_labels(data, registry)
     with pytest.raises(ValueError, match="instance slots"):
         labelled.to_device(norm, thing_mask=registry.thing_mask(), num_instances=2)
+
+
+def test_a_checkpoint_of_another_grid_size_is_refused_by_name(tmp_path):
+    """from_bytes keeps the saved shapes: the loader must notice a changed config."""
+    config = make_config()
+    loop.save_checkpoint(tmp_path, fresh_state(config))
+    other = make_config(**{"field.geometry.log2_table": 11})
+    with pytest.raises(ValueError, match=r"state\.msgpack.*shapes differ.*geometry"):
+        loop.load_params(other, 1, tmp_path)
+    assert loop.load_params(config, 1, tmp_path) is not None

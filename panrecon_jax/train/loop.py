@@ -64,11 +64,21 @@ def load_checkpoint(workdir_stage: str | Path, template: TrainState) -> TrainSta
     path = Path(workdir_stage) / CKPT
     if not path.is_file():
         return None
+    host = jax.device_get(template)
     try:
-        return serialization.from_bytes(jax.device_get(template), path.read_bytes())
+        state = serialization.from_bytes(host, path.read_bytes())
     except Exception as e:  # noqa: BLE001 - name the file whatever went wrong
         raise ValueError(f"{path}: checkpoint does not match this config's train state "
                          f"({type(e).__name__}: {e}); delete it to start over") from None
+    # from_bytes restores whatever shapes were saved: a changed grid or head must not slip by
+    want = jax.tree_util.tree_flatten_with_path(host)[0]
+    got = jax.tree_util.tree_leaves(state)
+    bad = [f"{jax.tree_util.keystr(k)}: saved {np.shape(g)}, config {np.shape(w)}"
+           for (k, w), g in zip(want, got) if np.shape(w) != np.shape(g)]
+    if bad:
+        raise ValueError(f"{path}: checkpoint shapes differ from this config's train state "
+                         f"({'; '.join(bad[:3])}); delete it to start over")
+    return state
 
 
 def load_params(config, stage: int, workdir_stage: str | Path) -> dict:
