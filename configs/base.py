@@ -7,20 +7,9 @@ Values marked "ours" are where the paper is silent (DESIGN section 4).
 
 import ml_collections
 
-ROOM_CLASSES = (
-    # name | prompt words | thing/stuff  (colour: NYU40 order unless given)
-    "wall|wall|stuff|174,199,232",
-    "floor|floor|stuff|152,223,138",
-    "ceiling|ceiling|stuff|78,71,183",
-    "chair|chair|thing|188,189,34",
-    "table|table|thing|255,152,150",
-    "sofa|sofa. couch|thing|140,86,75",
-    "cabinet|cabinet|thing|31,119,180",
-    "bed|bed|thing|255,187,120",
-    "lamp|lamp|thing|219,219,141",
-    "plant|plant|thing|44,160,44",
-    "box|box|thing|172,114,82",
-)
+# The room's prompt list, "name | prompt words | thing/stuff | r,g,b" in id order 1..C; it
+# lives with the generator so its labels and this list cannot drift apart.
+from panrecon_jax.data.synthetic_room import ROOM_CLASSES  # noqa: E402,F401
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -99,9 +88,11 @@ def get_config() -> ml_collections.ConfigDict:
                                                 base_res=16, max_res=2048))
     f.color = ml_collections.ConfigDict(dict(levels=12, features=2, log2_table=17,
                                              base_res=16, max_res=512))
-    f.semantic = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=19,
+    # label volumes (PR++: L=8, F=4, 16 -> 1024); CPU T = 2^17 (ours): labels are piecewise
+    # constant, and 2^19 cost 15% more per stage-2 step for 1.4 PQ^s on the room
+    f.semantic = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=17,
                                                 base_res=16, max_res=1024))
-    f.instance = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=19,
+    f.instance = ml_collections.ConfigDict(dict(levels=8, features=4, log2_table=17,
                                                 base_res=16, max_res=1024))
     f.sdf_hidden = 128
     f.sdf_layers = 1
@@ -132,8 +123,8 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- train ----------------
     c.train = t = ml_collections.ConfigDict()
-    t.stage1_steps = 400  # ours: room -> Chamfer-L1 1.9 cm, F@5cm 0.96 (experiments/stage1_room.py)
-    t.stage2_steps = 300  # ours: labels on the stage-1 geometry; keeps the default run near 10 min on 2 cores
+    t.stage1_steps = 350  # ours: room -> Chamfer-L1 < 2 cm, F@5cm > 0.95 within 4 min on 2 cores
+    t.stage2_steps = 260  # ours: labels on the stage-1 geometry; the whole default run within 10 min
     t.steps = -1  # if >= 0, overrides the step count of every stage (quick runs)
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2

@@ -10,16 +10,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import base  # noqa: E402
 
-STREET_CLASSES = (
-    "road|road|stuff|128,64,128",
-    "sidewalk|sidewalk|stuff|244,35,232",
-    "building|building|stuff|70,70,70",
-    "vegetation|vegetation. tree|stuff|107,142,35",
-    "car|car|thing|0,0,142",
-    "pole|pole|thing|153,153,153",
-    "person|person. pedestrian|thing|220,20,60",
-    "bicycle|bicycle. bike|thing|119,11,32",
-)
+from panrecon_jax.data.synthetic_street import STREET_CLASSES  # noqa: E402 (with the generator)
 
 
 def get_config():

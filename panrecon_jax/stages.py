@@ -219,6 +219,30 @@ def _read_test_render(folder, name: str, height: int, width: int) -> dict | None
             "instance": img["instance_id"].astype(np.int32)}
 
 
+def _observed_gt_vertices(r, thing: np.ndarray) -> "trimesh.Trimesh":  # noqa: F821
+    """The GT mesh's vertices that some camera saw, with remapped labels (stuff: instance 0).
+
+    Culled like the geometric metrics (config.eval.cull_margin_m): the synthetic GT mesh also
+    has surfaces no frame observed (undersides, backs against walls), which no method could
+    label; real GT meshes (ScanNet) are scans, so they hold only observed surfaces anyway.
+    """
+    import trimesh
+
+    from panrecon_jax.evaluation.mesh import observed_mask
+
+    g = r.scene.gt_mesh
+    seen = observed_mask(np.asarray(g.vertices), K=r.scene.K, c2w=r.scene.c2w,
+                         depth=lambda i: np.asarray(r.scene.depth[i], np.float32),
+                         margin_m=float(r.config.eval.cull_margin_m))
+    gsem = r.classes.remap_table(r.scene.classes)[
+        np.asarray(g.vertex_attributes["semantic"], np.int64)]
+    gins = np.where(thing[gsem], np.asarray(g.vertex_attributes["instance"], np.int64), 0)
+    out = trimesh.Trimesh(np.asarray(g.vertices)[seen], np.zeros((0, 3), np.int64),
+                          process=False)
+    out.vertex_attributes = {"semantic": gsem[seen], "instance": gins[seen]}
+    return out
+
+
 PERCENT_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "mesh_miou", "mesh_mcov")
 
 
@@ -266,12 +290,7 @@ def run_eval(r) -> None:
                 {"rgb": np.asarray(test.rgb[k]), "semantic": gt_sem[k], "instance": gt_ins[k]},
                 {"rgb": preds[k]["rgb"], "semantic": pred_sem[k], "instance": pred_ins[k]})
     if r.scene.gt_mesh is not None and r.scene.classes is not None:
-        gt_mesh = r.scene.gt_mesh.copy()
-        remap = r.classes.remap_table(r.scene.classes)
-        gsem = remap[np.asarray(r.scene.gt_mesh.vertex_attributes["semantic"], np.int64)]
-        gt_mesh.vertex_attributes = {
-            "semantic": gsem,
-            "instance": np.where(thing[gsem], r.scene.gt_mesh.vertex_attributes["instance"], 0)}
+        gt_mesh = _observed_gt_vertices(r, thing)
         lab3d = mesh_label_metrics(mesh, ply["semantic"], ply["instance"], gt_mesh,
                                    num_classes=r.classes.num_classes, thing_mask=thing,
                                    max_dist_m=float(r.config.eval.mesh_label_max_dist_m),

@@ -17,7 +17,7 @@ from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.layout import Builder, Look
 from panrecon_jax.data.scene import Scene
 
-# The generator's own class list: the same names and order as configs/base.py ROOM_CLASSES.
+# The room's class list (configs/base.py imports it): name | prompt words | thing/stuff | colour.
 ROOM_CLASSES = (
     "wall|wall|stuff|174,199,232",
     "floor|floor|stuff|152,223,138",

@@ -184,7 +184,7 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         far = np.asarray(box_exit(jnp.asarray(origin, jnp.float32)[None],
                                   jnp.asarray(dirs, jnp.float32)))
         hits = trace_rays(params, spec, np.broadcast_to(origin, (n, 3)), dirs, near_m, far,
-                          n_steps=n_steps, chunk=chunk)
+                          n_steps=n_steps, chunk=chunk, tol=1e-4)  # 1e-4 x scale: < 1 mm
         t, hit, p = hits.t, hits.hit, hits.points
         world = norm.to_world(p[hit])
         q = query_points(params, world, norm, spec, view_dirs=d_world[hit], labels=labels)
