@@ -5,8 +5,8 @@ Run:  python experiments/association_quality.py --config configs/synthetic_room.
       python experiments/association_quality.py --mesh stage1 --workdir runs/synthetic_room
 
 Measures, on all frames of the scene: 3D mCov / mWCov of the per-vertex instances against
-the GT mesh labels (labels moved to the GT vertices by nearest vertex:
-evaluation.labels3d); scene-level PQ^s of the associated 2D instance maps with the corrected
+the labels of the GT vertices some frame saw (labels moved to them by nearest vertex:
+evaluation.labels3d, as the eval stage scores meshes); scene-level PQ^s of the associated 2D instance maps with the corrected
 semantics against GT (config.eval.protocol); semantic mIoU of the 2D labels before and after
 correction. --json prints {"graph": {mcov, mwcov, pq_s}, "tracking": {...}, "miou_before",
 "miou_after"} (mCov as fractions, the rest in percent).
@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from panrecon_jax.association import associate  # noqa: E402
 from panrecon_jax.config import class_registry, load_config  # noqa: E402
 from panrecon_jax.data.synthetic import make_synthetic_scene  # noqa: E402
-from panrecon_jax.evaluation.labels3d import mesh_label_metrics  # noqa: E402
+from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_part  # noqa: E402
 from panrecon_jax.evaluation.panoptic import panoptic_quality  # noqa: E402
 from panrecon_jax.evaluation.semantic import semantic_metrics  # noqa: E402
 from panrecon_jax.perception.quality import simulated_quality  # noqa: E402
@@ -99,7 +99,10 @@ def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
                                                    str(config.perception.simulated.preset))
     gt_sem = np.stack([t[0] for t in truth])
     gt_inst = np.stack([t[1] for t in truth])
-    gt_mesh = gt_mesh_in_prompt_ids(scene, registry)
+    # scored on the GT vertices some frame saw, as the eval stage does (labels3d.observed_part)
+    gt_mesh = observed_part(gt_mesh_in_prompt_ids(scene, registry), K=scene.K, c2w=scene.c2w,
+                            depth=lambda i: np.asarray(scene.depth[i], np.float32),
+                            margin_m=float(config.eval.cull_margin_m))
     if mesh_kind == "gt":
         mesh = stand_in_mesh(scene, noise_mm, int(config.seed),
                              float(config.association.visibility_tol_m))

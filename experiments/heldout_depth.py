@@ -13,6 +13,11 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from panrecon_jax.allocator import reexec_with_fast_malloc  # noqa: E402
+
+if __name__ == "__main__":
+    reexec_with_fast_malloc()
+
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 from absl import app, flags  # noqa: E402

@@ -220,27 +220,20 @@ def _read_test_render(folder, name: str, height: int, width: int) -> dict | None
 
 
 def _observed_gt_vertices(r, thing: np.ndarray) -> "trimesh.Trimesh":  # noqa: F821
-    """The GT mesh's vertices that some camera saw, with remapped labels (stuff: instance 0).
-
-    Culled like the geometric metrics (config.eval.cull_margin_m): the synthetic GT mesh also
-    has surfaces no frame observed (undersides, backs against walls), which no method could
-    label; real GT meshes (ScanNet) are scans, so they hold only observed surfaces anyway.
-    """
+    """The GT mesh's observed vertices (labels3d.observed_part), labels in the run's ids."""
     import trimesh
 
-    from panrecon_jax.evaluation.mesh import observed_mask
+    from panrecon_jax.evaluation.labels3d import observed_part
 
     g = r.scene.gt_mesh
-    seen = observed_mask(np.asarray(g.vertices), K=r.scene.K, c2w=r.scene.c2w,
-                         depth=lambda i: np.asarray(r.scene.depth[i], np.float32),
-                         margin_m=float(r.config.eval.cull_margin_m))
     gsem = r.classes.remap_table(r.scene.classes)[
         np.asarray(g.vertex_attributes["semantic"], np.int64)]
-    gins = np.where(thing[gsem], np.asarray(g.vertex_attributes["instance"], np.int64), 0)
-    out = trimesh.Trimesh(np.asarray(g.vertices)[seen], np.zeros((0, 3), np.int64),
-                          process=False)
-    out.vertex_attributes = {"semantic": gsem[seen], "instance": gins[seen]}
-    return out
+    gt = trimesh.Trimesh(np.asarray(g.vertices), np.asarray(g.faces), process=False)
+    gt.vertex_attributes = {"semantic": gsem, "instance": np.where(
+        thing[gsem], np.asarray(g.vertex_attributes["instance"], np.int64), 0)}
+    return observed_part(gt, K=r.scene.K, c2w=r.scene.c2w,
+                         depth=lambda i: np.asarray(r.scene.depth[i], np.float32),
+                         margin_m=float(r.config.eval.cull_margin_m))
 
 
 PERCENT_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "mesh_miou", "mesh_mcov")

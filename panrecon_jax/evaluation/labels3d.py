@@ -17,6 +17,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from panrecon_jax.evaluation.instance import coverage
+from panrecon_jax.evaluation.mesh import observed_mask
 from panrecon_jax.evaluation.panoptic import panoptic_quality
 from panrecon_jax.evaluation.semantic import confusion, miou_macc
 
@@ -33,6 +34,24 @@ def _gt_labels(gt_mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"gt_mesh: 'semantic' {sem.shape} and 'instance' {inst.shape} must "
                          f"have one entry per vertex ({len(gt_mesh.vertices)})")
     return sem, inst
+
+
+def observed_part(gt_mesh: trimesh.Trimesh, *, K: np.ndarray, c2w: np.ndarray, depth,
+                  margin_m: float = 0.05) -> trimesh.Trimesh:
+    """The labelled GT vertices some frame saw (a vertex-only mesh with the same attributes).
+
+    Culled like the geometric metrics (evaluation.mesh.observed_mask): a synthetic GT mesh
+    also has surfaces no frame observed (undersides, backs against walls) that no method
+    could label; real GT meshes (ScanNet) are scans, so they hold observed surfaces only.
+    K [N, 3, 3], c2w [N, 4, 4]; depth float [N, H, W] m or a callable frame -> [H, W].
+    """
+    sem, inst = _gt_labels(gt_mesh)
+    seen = observed_mask(np.asarray(gt_mesh.vertices), K=K, c2w=c2w, depth=depth,
+                         margin_m=margin_m)
+    out = trimesh.Trimesh(np.asarray(gt_mesh.vertices)[seen], np.zeros((0, 3), np.int64),
+                          process=False)
+    out.vertex_attributes = {"semantic": sem[seen], "instance": inst[seen]}
+    return out
 
 
 def _scores(pred_sem, pred_inst, gt_sem, gt_inst, *, num_classes, thing, protocol):
