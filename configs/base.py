@@ -129,7 +129,7 @@ def get_config() -> ml_collections.ConfigDict:
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2
     t.lr_decoder = 2e-4 * 10  # ours: PR++ hard-codes 2e-4 for 20k+ steps; short CPU runs need more
-    t.lr_xi = 1e-3
+    t.lr_xi = 1e-2  # ours: PR++ 1e-3 over 20k+ steps; in a few hundred xi barely sharpens
     t.lr_decay_final = 0.1  # exponential decay to this fraction at the last step
     t.weights = ml_collections.ConfigDict(dict(depth=2.5, sdf_near=30.0, sdf_far=10.0,
                                                eikonal=1.0, color=30.0, semantic=80.0,

@@ -18,6 +18,9 @@ def get_config(path: str = "../shared/data/redkitchen-50"):
     c.data.path = path
     c.data.test_every = 5
     c.data.depth_max = 6.0
+    # real Kinect depth, 40 training frames of 640x480: 600 steps give a held-out median depth
+    # error of 2.4 cm (350: 3.1 cm; experiments/heldout_depth.py)
+    c.train.stage1_steps = 600
     c.perception.masks.backend = "precomputed"
     c.perception.features.backend = "none"
     return c
