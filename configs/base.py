@@ -183,6 +183,9 @@ def get_config() -> ml_collections.ConfigDict:
     x.path_frames = 24  # novel views along a smooth path
     x.path_scale = 0.5  # path views at this share of the test-view size (ours: they are for looking at)
     x.glb = True
+    # thing pixels / vertices take their best instance and its class from the association's
+    # vote, so an instance is one panoptic segment (ours; False: independent argmaxes)
+    x.consistent_panoptic = True
 
     # ---------------- pipeline ----------------
     c.pipeline = pl = ml_collections.ConfigDict()

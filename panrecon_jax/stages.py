@@ -166,17 +166,26 @@ def run_export(r) -> None:
     mesh = _mesh_of(r, params)
     save_mesh_ply(mesh, r.path("stage2", "mesh.ply"))
     thing = r.classes.thing_mask()
-    lab = vertex_labels(params, np.asarray(mesh.vertices), r.norm, r.config.field, thing)
+    ic = _instance_class(r)
+    lab = vertex_labels(params, np.asarray(mesh.vertices), r.norm, r.config.field, thing,
+                        instance_class=ic)
     test = _test_scene(r) if len(r.split[1]) else _train_scene(r).select([0])
     views = {"K": test.K, "c2w": test.c2w, "names": test.names, "height": test.height,
              "width": test.width, "depth_range": _depth_range(test)}
-    render_fn = surface_render_fn(params, r.norm, r.config.field, thing)
+    render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic)
     summary = write_exports(
         r.dir, r.classes, r.config.export,
         mesh={"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
               "semantic": lab["semantic"], "instance": lab["instance"], "rgb": lab["rgb"]},
         render_fn=render_fn, views=views, up=up_from_cameras(r.scene.c2w))
     r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
+
+
+def _instance_class(r) -> np.ndarray | None:
+    """int [N + 1]: the association's class of every global id, if outputs are fused by it."""
+    if not bool(r.config.export.get("consistent_panoptic", False)):
+        return None
+    return np.asarray(np.load(r.path("association", "vertices.npz"))["instance_class"])
 
 
 def _depth_range(scene) -> tuple[float, float]:
@@ -193,14 +202,16 @@ def _test_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
     how = str(r.config.eval.render)
     if how == "volume":
         return [label_images(params, test.K[i], test.c2w[i], test.height, test.width, r.norm,
-                             r.config.field, thing) for i in range(test.num_frames)]
+                             r.config.field, thing, instance_class=_instance_class(r))
+                for i in range(test.num_frames)]
     if how != "surface":
         raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")
     render_fn, out = None, []
     for i, name in enumerate(test.names):
         pred = _read_test_render(r.path("export", "renders"), name, test.height, test.width)
         if pred is None:  # export skipped, scaled, or files removed: trace the view here
-            render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing)
+            render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing,
+                                                       instance_class=_instance_class(r))
             pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
         out.append(pred)
     return out

@@ -391,3 +391,22 @@ def test_up_from_cameras_snaps_to_the_nearest_axis_only_when_close():
     up = figures.up_from_cameras(cams(30.0))
     np.testing.assert_allclose(up, [0, np.sin(np.radians(30)), np.cos(np.radians(30))],
                                atol=1e-12)
+
+
+def test_consistent_panoptic_picks_an_instance_of_the_pixels_class():
+    """Class head decides the class; the slot is the best instance of that class (never none)."""
+    from panrecon_jax.geometry.views import panoptic_from_probs
+
+    thing = np.array([False, False, True, True, True])  # void, wall, chair, table, lamp
+    instance_class = np.array([0, 2, 3, 2])  # ids 1 and 3 are chairs, 2 is a table
+    sem_scores = np.eye(5)[[2, 1, 3, 4]]  # chair, wall, table, lamp (no lamp instance)
+    ins_scores = np.array([[0.0, 0.1, 0.9, 0.5],   # table slot best, chair slot 3 next
+                           [0.9, 0.0, 0.0, 0.0],   # wall: no instance
+                           [0.9, 0.0, 0.2, 0.1],   # 'none' best, then the table slot
+                           [0.0, 0.8, 0.1, 0.0]])  # lamp: no lamp instance -> slot 1, chair
+    sem, ins = panoptic_from_probs(sem_scores, ins_scores, thing, instance_class=instance_class)
+    np.testing.assert_array_equal(sem, [2, 1, 3, 2])
+    np.testing.assert_array_equal(ins, [3, 0, 2, 1])
+    sem0, ins0 = panoptic_from_probs(sem_scores, ins_scores, thing)  # independent argmaxes
+    np.testing.assert_array_equal(sem0, [2, 1, 3, 4])
+    np.testing.assert_array_equal(ins0, [2, 0, 0, 1])

@@ -25,14 +25,37 @@ from panrecon_jax.geometry.surface import (SurfaceHits, default_min_step, march,
 
 
 def panoptic_from_probs(semantic: np.ndarray, instance: np.ndarray | None,
-                        thing_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(semantic id int32 [...], instance id int32 [...]) from class / slot scores [..., C+1] / [..., I]."""
+                        thing_mask: np.ndarray, *,
+                        instance_class: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(semantic id int32 [...], instance id int32 [...]) from class / slot scores [..., C+1] / [..., I].
+
+    instance_class: int [N + 1], the class of every global id (the association's vote; index
+    0 = none). With it the output is panoptically consistent: the class head decides the
+    class, and a thing pixel takes the best real instance slot (never 'none') among the
+    instances of that class, so an instance never splits into segments of several classes;
+    where no instance has the pixel's class, the best slot and its class win. Without it,
+    class and slot are independent argmaxes.
+    """
     sem = np.argmax(semantic, axis=-1).astype(np.int32)
     if instance is None:
         return sem, np.zeros_like(sem)
-    ins = np.argmax(instance, axis=-1).astype(np.int32)
-    ins = np.where(np.asarray(thing_mask, bool)[sem], ins, 0)
-    return sem, ins.astype(np.int32)
+    thing = np.asarray(thing_mask, bool)
+    if instance_class is None:
+        ins = np.argmax(instance, axis=-1).astype(np.int32)
+        return sem, np.where(thing[sem], ins, 0).astype(np.int32)
+    n_real = min(instance.shape[-1], len(instance_class)) - 1  # slots that are global ids
+    if n_real < 1:
+        return sem, np.zeros_like(sem)
+    slot_class = np.asarray(instance_class, np.int64)[1:n_real + 1]  # [n_real]
+    logits = np.asarray(instance)[..., 1:n_real + 1]
+    same = slot_class == sem[..., None]  # [..., n_real]: slots of the pixel's class
+    has_same = same.any(axis=-1)
+    best_same = np.argmax(np.where(same, logits, -np.inf), axis=-1) + 1
+    best_any = np.argmax(logits, axis=-1) + 1
+    ins = np.where(has_same, best_same, best_any)
+    sem = np.where(thing[sem] & ~has_same, slot_class[best_any - 1], sem)
+    ins = np.where(thing[sem], ins, 0)
+    return sem.astype(np.int32), ins.astype(np.int32)
 
 
 @functools.lru_cache(maxsize=8)
@@ -70,24 +93,27 @@ def query_points(params: dict, points: np.ndarray, norm: SceneNorm, field_cfg, *
 
 
 def vertex_labels(params: dict, vertices: np.ndarray, norm: SceneNorm, field_cfg,
-                  thing_mask: np.ndarray, *, chunk: int = 32768) -> dict[str, np.ndarray]:
+                  thing_mask: np.ndarray, *, chunk: int = 32768,
+                  instance_class: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-vertex 'semantic', 'instance' int32 [V] and 'rgb' uint8 [V, 3] of a labelled field."""
     q = query_points(params, vertices, norm, field_cfg, labels=True, chunk=chunk)
-    sem, ins = panoptic_from_probs(q["semantic_logits"], q["instance_logits"], thing_mask)
+    sem, ins = panoptic_from_probs(q["semantic_logits"], q["instance_logits"], thing_mask,
+                                   instance_class=instance_class)
     rgb = np.clip(np.round(q["rgb"] * 255), 0, 255).astype(np.uint8)
     return {"semantic": sem, "instance": ins, "rgb": rgb}
 
 
 def label_images(params: dict, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
                  norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
-                 chunk: int = 4096) -> dict[str, np.ndarray]:
+                 chunk: int = 4096,
+                 instance_class: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Volume-rendered view (as trained): rgb [H, W, 3], depth [H, W] m, semantic, instance."""
     out = model.render_image(params, K, c2w, height, width, norm, field_cfg,
                              labels=model.has_labels(params), chunk=chunk)
     res = {"rgb": np.clip(out["rgb"], 0, 1), "depth": out["depth"]}
     if "semantic" in out:
-        res["semantic"], res["instance"] = panoptic_from_probs(out["semantic"], out["instance"],
-                                                               thing_mask)
+        res["semantic"], res["instance"] = panoptic_from_probs(
+            out["semantic"], out["instance"], thing_mask, instance_class=instance_class)
     return res
 
 
@@ -166,7 +192,8 @@ def _put(full: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
-                      near_m: float = 0.05, n_steps: int = 96, chunk: int = 8192):
+                      near_m: float = 0.05, n_steps: int = 96, chunk: int = 8192,
+                      instance_class: np.ndarray | None = None):
     """render_fn(K, c2w, H, W) for export: sphere-traced surface, heads queried at the hit.
 
     Depth is z-depth in metres (0 where no surface within the scene box); labels need a
@@ -193,7 +220,8 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         out = {"rgb": rgb.reshape(height, width, 3),
                "depth": np.where(hit, t, 0.0).astype(np.float32).reshape(height, width)}
         if labels:
-            sem, ins = panoptic_from_probs(q["semantic_logits"], q["instance_logits"], thing_mask)
+            sem, ins = panoptic_from_probs(q["semantic_logits"], q["instance_logits"],
+                                           thing_mask, instance_class=instance_class)
             s_img, i_img = np.zeros(n, np.int32), np.zeros(n, np.int32)
             s_img[hit], i_img[hit] = sem, ins
             out["semantic"], out["instance"] = s_img.reshape(height, width), i_img.reshape(height, width)
