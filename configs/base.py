@@ -123,7 +123,7 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- train ----------------
     c.train = t = ml_collections.ConfigDict()
-    t.stage1_steps = 350  # ours: room -> Chamfer-L1 < 2 cm, F@5cm > 0.95 within 4 min on 2 cores
+    t.stage1_steps = 330  # ours: room -> Chamfer-L1 < 2 cm, F@5cm > 0.95 within 4 min on 2 cores (350: 3.1-4.0 min)
     t.stage2_steps = 340  # ours: labels on the stage-1 geometry (260: mIoU 70, 360: 75 on the room); the run within 10 min
     t.steps = -1  # if >= 0, overrides the step count of every stage (quick runs)
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU

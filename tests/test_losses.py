@@ -93,3 +93,15 @@ def test_cross_entropy_is_minus_log_of_the_labelled_probability():
     np.testing.assert_allclose(got, -(np.log(0.7) + np.log(0.5)) / 2, rtol=1e-6)
     empty = losses.cross_entropy(probs=probs, labels=labels, mask=jnp.asarray([False, False, True]))
     assert np.isfinite(float(empty)) and float(empty) > 10  # floored, not inf
+
+
+def test_free_space_term_keeps_pushing_far_below_zero():
+    """Beyond -beta s = 10 the exp term is its tangent: finite, with the slope e^10 beta."""
+    s = jnp.asarray([-1.0, -2.0, -10.0, -100.0], jnp.float32)
+    b = jnp.full_like(s, 5.0)  # far from the surface: the free-space branch
+    per, _ = losses.sdf_loss_terms(sdf=s, b=b, tau=TAU, beta=BETA)
+    np.testing.assert_allclose(per[:2], np.expm1(-BETA * np.asarray(s[:2], np.float64)),
+                               rtol=1e-5)
+    grad = jax.grad(lambda x: losses.sdf_loss_terms(sdf=x, b=b, tau=TAU, beta=BETA)[0].sum())(s)
+    assert np.all(np.isfinite(per)) and np.all(np.isfinite(grad))
+    np.testing.assert_allclose(grad[2:], -BETA * np.exp(10.0), rtol=1e-4)  # never zero

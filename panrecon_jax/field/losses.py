@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 PROB_FLOOR = 1e-6  # log of a composited probability is floored here (empty rays)
 
@@ -29,10 +30,21 @@ def sdf_loss_terms(*, sdf: jax.Array, b: jax.Array, tau: float,
     the observed surface. |b| <= tau: |s - b|; otherwise max(0, exp(-beta s) - 1, s - b).
     """
     near = jnp.abs(b) <= tau
-    # exp only where it matters: beta s is clamped so a large negative sdf cannot overflow
-    free = jnp.maximum(jnp.maximum(jnp.expm1(-beta * jnp.maximum(sdf, -30.0 / beta)), 0.0),
-                       sdf - b)
+    free = jnp.maximum(jnp.maximum(_expm1_linear_tail(-beta * sdf), 0.0), sdf - b)
     return jnp.where(near, jnp.abs(sdf - b), free), near
+
+
+EXP_TAIL = 10.0  # -beta s beyond which exp(-beta s) - 1 continues as its tangent line
+
+
+def _expm1_linear_tail(x: jax.Array) -> jax.Array:
+    """expm1(x) for x <= 10, then its tangent: finite, and never a zero gradient.
+
+    A clamp of x would zero the gradient exactly where free space is most wrong: an
+    outdoor scene normalised by ~50 m starts with SDFs of tens of metres below zero, and
+    the far term then pushed on nothing (the street's stage 1 never formed a surface).
+    """
+    return jnp.expm1(jnp.minimum(x, EXP_TAIL)) + np.exp(EXP_TAIL) * jnp.maximum(x - EXP_TAIL, 0.0)
 
 
 def sdf_loss(*, sdf: jax.Array, b: jax.Array, mask: jax.Array, tau: float,
