@@ -201,8 +201,9 @@ def _test_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
 
     how = str(r.config.eval.render)
     if how == "volume":
+        ic = _instance_class(r)
         return [label_images(params, test.K[i], test.c2w[i], test.height, test.width, r.norm,
-                             r.config.field, thing, instance_class=_instance_class(r))
+                             r.config.field, thing, instance_class=ic)
                 for i in range(test.num_frames)]
     if how != "surface":
         raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")

@@ -170,7 +170,7 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     state = _in_chunks(lambda o, d, n: init(params, o, d, n), everything, chunk,
                        origins, dirs, near_a)
     for _ in range(-(-int(n_steps) // int(round_steps))):
-        active = np.flatnonzero(~(state.found | (state.t >= far)))
+        active = np.flatnonzero(~state.done(far))
         if not len(active):
             break
         sub = _in_chunks(lambda o, d, st, f, m: step(params, o, d, st, f, m), active, chunk,
