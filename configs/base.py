@@ -111,6 +111,10 @@ def get_config() -> ml_collections.ConfigDict:
     f.init_s0 = 0.4  # xi = exp(10 s0)
     f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours
     f.sphere_inside_out = True  # init SDF = r - |x|: cameras inside a room start in free space (ours)
+    f.label_samples = 8  # label heads at each ray's 8 heaviest samples of 35, not all (ours: labels use detached weights)
+    f.background = "none"  # none | sky: a learned colour per direction for rays that hit nothing (outdoor) (ours)
+    f.sdf_init = "sphere"  # sphere | ground_plane (outdoor: the half-space above the road, data/ground.py) (ours)
+    f.ground_plane = ()  # (n_x, n_y, n_z, height_m) world plane for ground_plane; () = estimated from depth
     f.sampling = ml_collections.ConfigDict()
     f.sampling.n_band = 10  # samples in [d - band, d + band]
     f.sampling.band_m = 0.1
@@ -129,6 +133,7 @@ def get_config() -> ml_collections.ConfigDict:
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2
     t.lr_decoder = 2e-4 * 10  # ours: PR++ hard-codes 2e-4 for 20k+ steps; short CPU runs need more
+    t.geometry_lr_scale = 1.0  # x lr_grid / lr_decoder for the geometry table and SDF head (outdoor scales: < 1)
     t.lr_xi = 1e-2  # ours: PR++ 1e-3 over 20k+ steps; in a few hundred xi barely sharpens
     t.lr_decay_final = 0.1  # exponential decay to this fraction at the last step
     t.weights = ml_collections.ConfigDict(dict(depth=2.5, sdf_near=30.0, sdf_far=10.0,
@@ -153,9 +158,11 @@ def get_config() -> ml_collections.ConfigDict:
     a.method = "graph"  # graph | tracking
     a.fh_k = 0.01  # Felzenszwalb threshold (ScanNet segmentator)
     a.fh_min_size = 20
+    a.mask_cut_weight = 0.1  # + this x (share of frames whose masks cut a mesh edge) on the FH edge weights (ours; 0 = normals only, the paper; 0.03-0.5 all give room mCov 0.77-0.78)
     a.visibility_tol_m = 0.05  # ours
     a.overlap_threshold = 0.5  # U above which a node votes for the centre (ours)
     a.match_iou = 0.25  # 2D/3D IoU needed to associate (ours)
+    a.clustering = "agglomerative"  # agglomerative (mask-level votes on node groups, ours) | components (the paper: connected components)
     a.min_instance_nodes = 1
     a.min_member_ratio = 0.2  # a node is a thing if in a mask in >= this share of its labelled views (ours)
     a.negative_min_labelled = 0.5  # nodes mostly on unknown pixels cast no -1 votes (ours)

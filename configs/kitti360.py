@@ -20,7 +20,5 @@ def get_config(sequence: str = "2013_05_28_drive_0000_sync"):
     c.data.max_frames = 200
     c.data.depth_max = 80.0
     c.data.classes = synthetic_street.STREET_CLASSES
-    c.field.sampling.band_m = 0.3
-    c.field.sdf_tau_m = 0.5
-    c.association.visibility_tol_m = 0.3
+    synthetic_street.outdoor(c)
     return c

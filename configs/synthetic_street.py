@@ -13,6 +13,18 @@ import base  # noqa: E402
 from panrecon_jax.data.synthetic_street import STREET_CLASSES  # noqa: E402 (with the generator)
 
 
+def outdoor(c) -> None:
+    """Field and association settings of street scales (also configs/kitti360.py)."""
+    c.field.sampling.band_m = 0.3
+    c.field.sdf_tau_m = 0.5
+    # exp(-beta s) at beta = 5/m (the room's) is e^10 at 2 m inside: at street scale the
+    # free-space term then outweighs everything and stage 1 diverged (sdf_far 9e3 by step 25)
+    c.field.sdf_beta = 1.0
+    c.field.sdf_init = "ground_plane"  # no sphere in the box holds a 160 m drive's cameras
+    c.field.background = "sky"  # no depth returns from the sky, but it has a colour
+    c.association.visibility_tol_m = 0.3
+
+
 def get_config():
     c = base.get_config()
     c.name = "synthetic_street"
@@ -20,8 +32,7 @@ def get_config():
     c.data.classes = STREET_CLASSES
     c.data.synthetic.num_frames = 100
     c.data.synthetic.fov_deg = 80.0
-    c.field.sampling.band_m = 0.3
-    c.field.sdf_tau_m = 0.5
-    c.association.visibility_tol_m = 0.3
+    outdoor(c)
     c.field.max_instances = 96  # the street has ~50 instances (+ slot 0)
+    c.train.stage1_steps = 500  # 160 m of street: depth L1 0.28 m after 200 steps, still falling
     return c

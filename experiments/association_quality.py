@@ -32,21 +32,10 @@ sys.path.insert(0, str(ROOT))
 from panrecon_jax.association import associate  # noqa: E402
 from panrecon_jax.config import class_registry, load_config  # noqa: E402
 from panrecon_jax.data.synthetic import make_synthetic_scene  # noqa: E402
-from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_part  # noqa: E402
+from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids  # noqa: E402
 from panrecon_jax.evaluation.panoptic import panoptic_quality  # noqa: E402
 from panrecon_jax.evaluation.semantic import semantic_metrics  # noqa: E402
 from panrecon_jax.perception.quality import simulated_quality  # noqa: E402
-
-
-def gt_mesh_in_prompt_ids(scene, registry):
-    """The scene's GT mesh with semantic ids of the prompt registry (unprompted -> 0)."""
-    mesh = scene.gt_mesh.copy()
-    table = registry.remap_table(scene.classes)  # scene id -> prompt id
-    sem = np.asarray(scene.gt_mesh.vertex_attributes["semantic"], np.int64)
-    mesh.vertex_attributes["semantic"] = table[sem]
-    mesh.vertex_attributes["instance"] = np.asarray(
-        scene.gt_mesh.vertex_attributes["instance"], np.int64)
-    return mesh
 
 
 def stand_in_mesh(scene, noise_mm: float, seed: int, tol: float = 0.05):
@@ -100,9 +89,7 @@ def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
     gt_sem = np.stack([t[0] for t in truth])
     gt_inst = np.stack([t[1] for t in truth])
     # scored on the GT vertices some frame saw, as the eval stage does (labels3d.observed_part)
-    gt_mesh = observed_part(gt_mesh_in_prompt_ids(scene, registry), K=scene.K, c2w=scene.c2w,
-                            depth=lambda i: np.asarray(scene.depth[i], np.float32),
-                            margin_m=float(config.eval.cull_margin_m))
+    gt_mesh = observed_gt_in_run_ids(scene, registry, margin_m=float(config.eval.cull_margin_m))
     if mesh_kind == "gt":
         mesh = stand_in_mesh(scene, noise_mm, int(config.seed),
                              float(config.association.visibility_tol_m))

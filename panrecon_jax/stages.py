@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from tqdm import tqdm
 
 from panrecon_jax import workdir as wd
 
@@ -115,18 +116,18 @@ def run_association(r) -> None:
 
 
 def _fallback_depth(r, scene, depth: np.ndarray) -> np.ndarray | None:
-    """Depth rendered from the stage-1 field where the sensor has holes (None if it has none)."""
+    """The depth with its holes sphere-traced from the stage-1 field (None if it has none)."""
     holes = float(np.mean(depth <= 0))
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
-    from panrecon_jax.field.model import render_image
+    from panrecon_jax.geometry.views import fill_depth_holes
     from panrecon_jax.train import loop
 
     params = loop.load_params(r.config, 1, r.path("stage1"))
-    r.log(f"  {holes:.1%} of depth pixels are holes: rendering stage-1 depth as fallback")
-    out = np.stack([render_image(params, scene.K[i], scene.c2w[i], scene.height, scene.width,
-                                 r.norm, r.config.field)["depth"] for i in range(scene.num_frames)])
-    return out.astype(np.float32)
+    r.log(f"  {holes:.1%} of depth pixels are holes: tracing them on the stage-1 field")
+    return np.stack([fill_depth_holes(params, r.norm, r.config.field, scene.K[i], scene.c2w[i],
+                                      depth[i]) for i in tqdm(range(scene.num_frames),
+                                                              desc="hole depth", leave=False)])
 
 
 # ---- stage 2 ----------------------------------------------------------------------------
@@ -231,30 +232,13 @@ def _read_test_render(folder, name: str, height: int, width: int) -> dict | None
             "instance": img["instance_id"].astype(np.int32)}
 
 
-def _observed_gt_vertices(r, thing: np.ndarray) -> "trimesh.Trimesh":  # noqa: F821
-    """The GT mesh's observed vertices (labels3d.observed_part), labels in the run's ids."""
-    import trimesh
-
-    from panrecon_jax.evaluation.labels3d import observed_part
-
-    g = r.scene.gt_mesh
-    gsem = r.classes.remap_table(r.scene.classes)[
-        np.asarray(g.vertex_attributes["semantic"], np.int64)]
-    gt = trimesh.Trimesh(np.asarray(g.vertices), np.asarray(g.faces), process=False)
-    gt.vertex_attributes = {"semantic": gsem, "instance": np.where(
-        thing[gsem], np.asarray(g.vertex_attributes["instance"], np.int64), 0)}
-    return observed_part(gt, K=r.scene.K, c2w=r.scene.c2w,
-                         depth=lambda i: np.asarray(r.scene.depth[i], np.float32),
-                         margin_m=float(r.config.eval.cull_margin_m))
-
-
 PERCENT_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "mesh_miou", "mesh_mcov")
 
 
 def run_eval(r) -> None:
     """Held-out test views rendered from the final field, and the exported mesh, against GT."""
     from panrecon_jax.evaluation.instance import coverage
-    from panrecon_jax.evaluation.labels3d import mesh_label_metrics
+    from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids
     from panrecon_jax.evaluation.panoptic import panoptic_quality
     from panrecon_jax.evaluation.semantic import semantic_metrics
     from panrecon_jax.export.figures import up_from_cameras
@@ -295,7 +279,8 @@ def run_eval(r) -> None:
                 {"rgb": np.asarray(test.rgb[k]), "semantic": gt_sem[k], "instance": gt_ins[k]},
                 {"rgb": preds[k]["rgb"], "semantic": pred_sem[k], "instance": pred_ins[k]})
     if r.scene.gt_mesh is not None and r.scene.classes is not None:
-        gt_mesh = _observed_gt_vertices(r, thing)
+        gt_mesh = observed_gt_in_run_ids(r.scene, r.classes,
+                                         margin_m=float(r.config.eval.cull_margin_m))
         lab3d = mesh_label_metrics(mesh, ply["semantic"], ply["instance"], gt_mesh,
                                    num_classes=r.classes.num_classes, thing_mask=thing,
                                    max_dist_m=float(r.config.eval.mesh_label_max_dist_m),

@@ -254,3 +254,116 @@ def test_node_vote_takes_the_majority_id_and_leaves_weak_nodes_out():
     mask_instance = a(1, 2, 1)  # masks 0 and 2 took id 1, mask 1 took id 2
     out = matching.vote_nodes(obs, mask_instance, min_share=0.2)
     np.testing.assert_array_equal(out, [1, 0, 0])  # node 0: 8 px of id 1 vs 3 of id 2
+
+
+def _rugs_on_a_floor(c2w):
+    """Two flat rugs side by side on the floor: one plane, so normals see one surface."""
+    from panrecon_jax.data import camera
+
+    parts = [sc.box_parts([], [], [])[0]]
+    mesh, K, depth, sem, inst = sc.render(parts, c2w)
+
+    def rug(p):
+        on = (np.abs(p[:, 0]) < 0.6) & (np.abs(p[:, 1]) < 0.4)
+        return np.where(on, np.where(p[:, 0] < 0, 1, 2), 0)
+
+    v_inst = rug(np.asarray(mesh.vertices))
+    mesh.vertex_attributes["instance"] = v_inst
+    mesh.vertex_attributes["semantic"] = np.where(v_inst > 0, sc.BOX, sc.FLOOR)
+    for f in range(len(c2w)):
+        uv = camera.pixel_grid(sc.H, sc.W).reshape(-1, 2)
+        d = depth[f].reshape(-1)
+        p = camera.camera_dirs(K[f], uv) * d[:, None] @ c2w[f][:3, :3].T + c2w[f][:3, 3]
+        r = np.where(d > 0, rug(p), 0).reshape(sc.H, sc.W)
+        inst[f] = r
+        sem[f] = np.where(r > 0, sc.BOX, sem[f])
+    return mesh, K, depth, sem, inst
+
+
+@pytest.mark.parametrize("merged", [(), (4,)])
+def test_rugs_on_one_plane_are_split_by_the_masks_not_the_normals(cfg, merged):
+    """Coplanar neighbours (touching cabinet fronts, rugs) are one superface by normals; the
+    mask cuts split them, so each rug is its own instance even with a mask over both."""
+    c2w = sc.orbit(12, height=1.8)
+    mesh, K, depth, sem, inst = _rugs_on_a_floor(c2w)
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(2), merge={f: (1, 2) for f in merged})
+    seen = sc.seen_once(mesh, K, c2w, depth)
+    gt = np.where(seen, mesh.vertex_attributes["instance"], -1)
+    normals_only = cfg.copy_and_resolve_references()
+    normals_only.mask_cut_weight = 0.0
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, normals_only)
+    assert res.num_instances < 2  # the plane is one superface: no rug can be told apart
+    res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    (a, pa), (b, pb) = _dominant(res.vertex_instance, gt, 1), _dominant(res.vertex_instance, gt, 2)
+    assert a > 0 and b > 0 and a != b and pa > 0.85 and pb > 0.85
+    assert (res.vertex_instance[gt == 0] == 0).mean() > 0.97
+    assert res.num_instances == 2
+
+
+def test_mask_cut_fraction_counts_frames_that_see_an_edge_cut():
+    from panrecon_jax.association.superfaces import mask_cut_fraction
+
+    # vertices 0-3 in a row along x, seen by one camera 2 m above looking down
+    v = np.array([[-0.3, 0, 0], [-0.1, 0, 0], [0.1, 0, 0], [0.3, 0, 0]], np.float64)
+    edges = np.array([[0, 1], [1, 2], [2, 3]])
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.diag([1.0, -1.0, -1.0])  # camera z down, y flipped (a right-handed turn)
+    c2w[2, 3] = 2.0
+    depth = np.full((100, 100), 2.0, np.float32)
+    half = np.zeros((100, 100), np.int64)
+    half[:, 50:] = 2
+    half[:, :50] = 1  # x < 0 -> mask 1, x > 0 -> mask 2
+    whole = np.ones((100, 100), np.int64)
+    left_only = np.where(half == 1, 1, 0)  # the right half in no mask
+    none = np.zeros((100, 100), np.int64)
+    frac = mask_cut_fraction(v, edges, np.repeat(K[None], 4, 0), np.repeat(c2w[None], 4, 0),
+                             np.repeat(depth[None], 4, 0), [half, whole, left_only, none],
+                             tol=0.05)
+    # edge 1-2 is cut by `half` and `left_only`, whole in `whole`; `none` gives no evidence
+    np.testing.assert_allclose(frac, [0.0, 2 / 3, 0.0])
+
+
+def _votes_from_masks(frames, n_nodes):
+    """graph.Votes of hand-made frames: each a list of masks (sets of member nodes); every
+    node is seen and labelled in every frame, members touch their mask, nothing else does.
+    Node edges: the given kept edges with 3 positive votes each."""
+    import scipy.sparse as sp
+
+    rows, cols, mask_frame = [], [], []
+    for f, masks in enumerate(frames):
+        for m in masks:
+            q = len(mask_frame)
+            mask_frame.append(f)
+            rows += list(m)
+            cols += [q] * len(m)
+    q = len(mask_frame)
+    member = sp.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n_nodes, q))
+    labelled = sp.csr_matrix(np.ones((n_nodes, len(frames)), np.int64))
+    return member, labelled, np.asarray(mask_frame)
+
+
+def test_agglomeration_does_not_chain_through_a_straddling_node():
+    """Nodes 0-1 are object A, 3-4 object B, node 2 straddles them: in A's mask in half the
+    frames and in B's in the other half, with kept edges 0-1, 0-2, 2-3, 3-4. Connected
+    components fuse A and B through node 2; the mask-level votes keep them apart."""
+    a_half = [[{0, 1, 2}, {3, 4}]] * 3
+    b_half = [[{0, 1}, {2, 3, 4}]] * 3
+    ea, eb = np.array([0, 0, 2, 3]), np.array([1, 2, 3, 4])
+
+    def votes(frames):
+        member, labelled, mask_frame = _votes_from_masks(frames, 5)
+        return graph.Votes(edge_a=ea, edge_b=eb, positive=np.full(4, 3), negative=np.zeros(4, int),
+                           member_count=np.asarray(member.sum(axis=1)).reshape(-1),
+                           labelled_count=np.full(5, len(frames)), member=member,
+                           labelled=labelled, touch=member, mask_frame=mask_frame)
+
+    kw = dict(min_member_ratio=0.2, min_instance_nodes=1, min_edge_votes=2)
+    v = votes(a_half + b_half)
+    assert len(set(graph.cluster(v, 5, **kw))) == 1  # single linkage: one instance
+    got = graph.agglomerate(v, 5, **kw)
+    assert got[0] == got[1] and got[3] == got[4] and got[0] != got[3]
+    assert got[2] not in (got[0], got[3])  # evidence for both sides cancels: on its own
+    # mostly in A's masks (5 of 6 frames): it joins A, and B stays apart
+    got = graph.agglomerate(votes(a_half + a_half[:2] + b_half[:1]), 5, **kw)
+    assert got[0] == got[1] == got[2] and got[3] == got[4] and got[0] != got[3]

@@ -182,6 +182,55 @@ def test_geometric_init_is_an_inside_out_sphere(smoke):
     assert np.median(cos) > 0.9  # normals point inwards, towards free space
 
 
+def test_plane_init_is_the_half_space_above_the_plane(smoke):
+    spec = dataclasses.replace(model.FieldSpec.from_config(smoke.field), sdf_hidden=128)
+    n = np.array([0.2, -0.3, 0.9])
+    n /= np.linalg.norm(n)
+    params = model.init_field(jax.random.PRNGKey(3), spec, ground_plane=(*n, -0.15))
+    x = jnp.asarray(np.random.default_rng(4).uniform(-1, 1, (256, 3)), jnp.float32)
+    s, g = jax.jit(model.sdf_and_grad, static_argnums=2)(params, x, spec)
+    # exact for any softplus beta (softplus(u) - softplus(-u) = u), up to the 1e-4 weight noise
+    np.testing.assert_allclose(s, np.asarray(x) @ n + 0.15, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(g) / np.linalg.norm(g, axis=1, keepdims=True),
+                               np.broadcast_to(n, (256, 3)), atol=2e-3)
+    # the pairs differ (their kinks sit at different heights), so training can tell them apart
+    b = np.asarray(params["sdf"][0]["b"])
+    assert len(np.unique(np.round(b, 6))) == len(b)
+
+
+def test_plane_init_refuses_a_deep_sdf_head(smoke):
+    spec = dataclasses.replace(model.FieldSpec.from_config(smoke.field), sdf_layers=2)
+    with pytest.raises(ValueError, match="sdf_layers = 1"):
+        model.init_field(jax.random.PRNGKey(0), spec, ground_plane=(0.0, 0.0, 1.0, 0.0))
+
+
+def test_sky_shows_where_rays_pass_everything_and_only_there(smoke):
+    spec = dataclasses.replace(model.FieldSpec.from_config(smoke.field), sdf_hidden=128,
+                               background="sky")
+    params = model.init_field(jax.random.PRNGKey(5), spec, ground_plane=(0.0, 0.0, 1.0, -0.5))
+    assert "sky" in params and "sky" not in model.init_field(jax.random.PRNGKey(5), smoke.field)
+    n = 16
+    rng = np.random.default_rng(3)
+    up = rng.normal(size=(n, 3)) * 0.3 + [0, 0, 1]  # away from the ground: nothing to hit
+    down = rng.normal(size=(n, 3)) * 0.3 + [0, 0, -1]  # into it
+    d = np.concatenate([up, down]) / np.linalg.norm(np.concatenate([up, down]), axis=1)[:, None]
+    rays = Rays(jnp.zeros((2 * n, 3), jnp.float32), jnp.asarray(d * 0.2, jnp.float32),
+                jnp.zeros((2 * n,), jnp.float32), jnp.float32(1.0))
+    out = jax.jit(model.render_rays, static_argnums=3)(params, rays, None, spec)
+    acc, rgb = np.asarray(out["acc"]), np.asarray(out["rgb"])
+    sky = np.asarray(model.sky_color(params, jnp.asarray(d, jnp.float32), spec))
+    assert acc[:n].max() < 1e-3 and acc[n:].min() > 0.99
+    np.testing.assert_allclose(rgb[:n], sky[:n], atol=2e-3)
+    no_sky = dict(params)
+    del no_sky["sky"]
+    surface = np.asarray(jax.jit(model.render_rays, static_argnums=3)(
+        no_sky, rays, None, dataclasses.replace(spec, background="none"))["rgb"])
+    np.testing.assert_allclose(rgb[n:], surface[n:], atol=1e-2)
+    assert np.abs(rgb[:n]).min() > 0.0 and np.abs(surface[:n]).max() < 1e-3
+    with pytest.raises(ValueError, match="background"):
+        dataclasses.replace(spec, background="stars")
+
+
 def test_render_image_pads_chunks_and_matches_render_rays(field):
     spec, params, run = field
     K = np.array([[20.0, 0, 8.5], [0, 20.0, 6.5], [0, 0, 1]])
@@ -201,3 +250,53 @@ def test_render_image_pads_chunks_and_matches_render_rays(field):
     d = np.asarray(rays.direction).reshape(13, 17, 3)[3, 5]
     expect = camera.camera_dirs(K, np.array([5.0, 3.0])) / norm.scale
     np.testing.assert_allclose(d, expect, rtol=1e-5)
+
+
+def test_query_points_matches_the_field_in_any_chunking(field):
+    from panrecon_jax.geometry.views import query_points
+
+    spec, params, _ = field
+    norm = SceneNorm(np.array([1.0, -2.0, 0.5]), 3.0, -np.ones(3), np.ones(3))
+    rng = np.random.default_rng(7)
+    pts = norm.to_world(rng.uniform(-0.8, 0.8, (53, 3)))
+    dirs = rng.normal(size=(53, 3))
+    direct = model.query(params, jnp.asarray(norm.to_normalized(pts), jnp.float32),
+                         jnp.asarray(dirs / norm.scale, jnp.float32), spec, labels=True)
+    for chunk in (8, 64):  # 53 points: full chunks, a short tail, and one padded chunk
+        got = query_points(params, pts, norm, spec, view_dirs=dirs, chunk=chunk)
+        for key in ("rgb", "grad", "semantic_logits", "instance_logits"):
+            np.testing.assert_allclose(got[key], direct[key], rtol=1e-4, atol=1e-5, err_msg=key)
+    empty = query_points(params, np.zeros((0, 3)), norm, spec)
+    assert empty["rgb"].shape == (0, 3) and empty["semantic_logits"].shape[0] == 0
+
+
+def test_label_heads_on_the_top_samples_drop_only_the_lightest_weight(field):
+    """label_samples = k composites labels over a ray's k heaviest samples: every label output
+    moves by at most the dropped weight mass (times the largest value), geometry not at all."""
+    spec, params, _ = field
+    rng = np.random.default_rng(11)
+    o = jnp.asarray(rng.uniform(-0.3, 0.3, (CHUNK, 3)), jnp.float32)
+    d = rng.normal(size=(CHUNK, 3))
+    d = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True) * 0.3, jnp.float32)
+    rays = Rays(o, d, jnp.asarray(rng.uniform(0.5, 2.0, CHUNK), jnp.float32), jnp.float32(2.0))
+    render_fn = jax.jit(lambda p, sp: model.render_rays(p, rays, None, sp, labels=True),
+                        static_argnums=1)
+    full = render_fn(params, dataclasses.replace(spec, label_samples=0))  # every sample
+    n_samples = full["weights"].shape[1]
+    for k in (4, n_samples):
+        top = render_fn(params, dataclasses.replace(spec, label_samples=k))
+        w = np.sort(np.asarray(full["weights"]), axis=1)
+        dropped = w[:, :-k].sum(axis=1) if k < n_samples else np.zeros(CHUNK)
+        for key in ("depth", "rgb", "acc"):
+            np.testing.assert_array_equal(top[key], full[key], err_msg=key)
+        for key in ("semantic", "instance"):
+            err = np.abs(np.asarray(top[key]) - np.asarray(full[key])).sum(axis=1)
+            assert np.all(err <= dropped + 1e-5), key
+        x = o[:, None, :] + full["t"][..., None] * d[:, None, :]  # every sample's point
+        per_sample = model.label_heads(params, x.reshape(-1, 3), spec)["feature"]
+        feat = float(jnp.abs(per_sample).max())
+        err = np.abs(np.asarray(top["feature"]) - np.asarray(full["feature"])).max(axis=1)
+        assert np.all(err <= dropped * feat + 1e-5)
+        if k == 4:
+            assert dropped.max() > 1e-4  # k = 4 really dropped something on this field
+            assert np.abs(np.asarray(top["semantic"]) - np.asarray(full["semantic"])).max() > 0

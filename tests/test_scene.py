@@ -1,6 +1,5 @@
 """Scene container: validation, lazy frames, bounds and normalisation."""
 
-import warnings
 
 import numpy as np
 import pytest

@@ -109,3 +109,40 @@ def test_compacted_rounds_trace_the_same_surface_as_one_march():
     np.testing.assert_allclose(out.t, np.asarray(ref.t), atol=1e-4)
     r = np.linalg.norm(out.points[out.hit], axis=1)
     np.testing.assert_allclose(r, 0.5, atol=0.05)  # the init is a sphere up to grid noise
+
+
+def test_depth_holes_are_traced_on_the_field_and_only_the_holes():
+    """A field that is exactly the floor z = 0 (the plane init): traced holes get the floor's
+    z-depth, pixels looking at the sky stay holes, measured pixels are kept as they are."""
+    import dataclasses
+
+    from panrecon_jax.config import load_config
+    from panrecon_jax.data.scene import SceneNorm
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import fill_depth_holes
+    from tests.conftest import REPO
+
+    cfg = load_config(str(REPO / "configs" / "smoke.py"))
+    spec = dataclasses.replace(model.FieldSpec.from_config(cfg.field), sdf_hidden=128)
+    norm = SceneNorm(np.zeros(3), 10.0, -np.full(3, 10.0), np.full(3, 10.0))
+    params = model.init_field(jax.random.PRNGKey(0), spec, ground_plane=(0.0, 0.0, 1.0, 0.0))
+    h, w, f = 24, 32, 30.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    a = np.radians(10.0)  # level camera along +x, pitched 10 degrees down, 1.5 m up
+    level = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    pitch = np.array([[1.0, 0, 0], [0, np.cos(a), np.sin(a)], [0, -np.sin(a), np.cos(a)]])
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = level @ pitch, (0.0, 0.0, 1.5)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    dirs = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1) @ c2w[:3, :3].T
+    floor = np.where(dirs[..., 2] < 0, 1.5 / np.maximum(-dirs[..., 2], 1e-9), 0.0)  # z-depth
+    floor = np.where(floor < 9.0, floor, 0.0)  # the box is 10 m: farther floor is outside
+    measured = np.where((u + v) % 3 == 0, 7.0, 0.0).astype(np.float32)  # every 3rd pixel
+    filled = fill_depth_holes(params, norm, spec, K, c2w, measured)
+    kept = measured > 0
+    np.testing.assert_array_equal(filled[kept], measured[kept])
+    near_floor = ~kept & (floor > 0)
+    assert near_floor.sum() > 50 and (~kept & (dirs[..., 2] > 0)).sum() > 20
+    # the init carries 1e-4 weight noise (~1 cm of SDF), stretched along grazing rays
+    np.testing.assert_allclose(filled[near_floor], floor[near_floor], rtol=5e-3)
+    assert np.all(filled[~kept & (dirs[..., 2] > 0)] == 0)  # the sky stays a hole

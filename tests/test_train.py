@@ -213,9 +213,35 @@ def test_bilinear_features_align_pixel_centres():
 def test_param_groups_split_grids_decoders_and_temperature(room):
     params = loop.initial_params(make_config(), 1)
     groups = param_groups(params)
-    assert set(jax.tree.leaves(groups["grid"])) == {"grid"}
-    assert set(jax.tree.leaves(groups["sdf"])) == {"decoder"}
+    assert set(jax.tree.leaves(groups["grid"]["color"])) == {"grid"}
+    assert set(jax.tree.leaves(groups["grid"]["geometry"])) == {"geometry_grid"}
+    assert set(jax.tree.leaves(groups["sdf"])) == {"geometry_decoder"}
+    assert set(jax.tree.leaves(groups["color"])) == {"decoder"}
     assert jax.tree.leaves(groups["xi"]) == ["xi"]
+
+
+def test_geometry_lr_scale_slows_only_the_geometry(room):
+    """One Adam step moves every leaf by ~lr: geometry leaves by geometry_lr_scale * lr."""
+    data, norm = room
+
+    def first_step_change(scale):
+        config = make_config(**{"train.geometry_lr_scale": scale})
+        state = fresh_state(config)
+        before = jax.tree.map(np.array, state.params)
+        after, _ = step_mod.make_train_step(config, stage=1)(state, data.to_device(norm))
+        return jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - b).max()),
+                            after.params, before)
+
+    full, slow = first_step_change(1.0), first_step_change(0.1)
+    for path in (("grid", "geometry"), ("sdf", 0, "w")):
+        a, b = full[path[0]][path[1]], slow[path[0]][path[1]]
+        if len(path) == 3:
+            a, b = a[path[2]], b[path[2]]
+        np.testing.assert_allclose(b, 0.1 * a, rtol=0.05)
+    np.testing.assert_allclose(slow["grid"]["color"], full["grid"]["color"], rtol=1e-3)
+    np.testing.assert_allclose(slow["color"][0]["w"], full["color"][0]["w"], rtol=1e-3)
+    with pytest.raises(ValueError, match="geometry_lr_scale"):
+        fresh_state(make_config(**{"train.geometry_lr_scale": 0.0}))
 
 
 def test_bad_train_data_is_a_clear_error(room):

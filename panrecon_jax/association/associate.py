@@ -138,6 +138,11 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     normals = np.asarray(mesh.vertex_normals, np.float64)
     edges = superfaces.mesh_edges(faces, vertices.shape[0])
     weights = superfaces.edge_weights(vertices, normals, edges)
+    cut_weight = float(config_assoc.get("mask_cut_weight", 0.0))
+    if cut_weight > 0:
+        weights = weights + cut_weight * superfaces.mask_cut_fraction(
+            vertices, edges, K, c2w, depth, [lab.instance for lab in labels], tol=tol,
+            stride=stride, rendered_depth=rendered_depth)
     segment = superfaces.felzenszwalb_segments(vertices.shape[0], edges, weights,
                                                k=float(config_assoc.fh_k),
                                                min_size=int(config_assoc.fh_min_size))
@@ -152,10 +157,14 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     votes = graph.vote(obs, overlap_threshold=float(config_assoc.overlap_threshold),
                        negative_min_labelled=float(config_assoc.negative_min_labelled),
                        outside_max_overlap=float(config_assoc.outside_max_overlap))
-    node_inst = graph.cluster(votes, obs.num_nodes,
-                              min_member_ratio=float(config_assoc.min_member_ratio),
-                              min_instance_nodes=int(config_assoc.min_instance_nodes),
-                              min_edge_votes=int(config_assoc.min_edge_votes))
+    clustering = str(config_assoc.get("clustering", "components"))
+    if clustering not in graph.CLUSTERINGS:
+        raise ValueError(f"config.association.clustering must be one of {graph.CLUSTERINGS}, "
+                         f"got {clustering!r}")
+    node_inst = (graph.agglomerate if clustering == "agglomerative" else graph.cluster)(
+        votes, obs.num_nodes, min_member_ratio=float(config_assoc.min_member_ratio),
+        min_instance_nodes=int(config_assoc.min_instance_nodes),
+        min_edge_votes=int(config_assoc.min_edge_votes))
     mask_inst = matching.match_masks(obs, node_inst, match_iou=float(config_assoc.match_iou))
     stats["clusters"] = int(node_inst.max(initial=0))
     if config_assoc.node_output == "vote":

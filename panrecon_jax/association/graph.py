@@ -68,6 +68,11 @@ class Votes:
     negative: np.ndarray  # int64 [E] -1 votes (as a positive count)
     member_count: np.ndarray  # int64 [S] masks in which the node is a member (U > threshold)
     labelled_count: np.ndarray  # int64 [S] frames where the node is seen and mostly labelled
+    # the evidence behind them, for clustering at the level of node groups (agglomerate):
+    member: sp.csr_matrix | None = None  # [S, Q] node is a member of mask q
+    labelled: sp.csr_matrix | None = None  # [S, F] node is seen and mostly labelled in frame f
+    touch: sp.csr_matrix | None = None  # [S, Q] node overlaps mask q (U > outside) there
+    mask_frame: np.ndarray | None = None  # int64 [Q] frame of each mask
 
 
 def thing_masks(labels: FrameLabels, thing: np.ndarray) -> np.ndarray:
@@ -167,7 +172,7 @@ def vote(obs: Observations, *, overlap_threshold: float, negative_min_labelled: 
 
     # Centre of each mask: argmax U, then more pixels, then the lower node id.
     srt = np.lexsort((-obs.hit_node, obs.hit_count, u, obs.hit_mask))
-    last = np.r_[obs.hit_mask[srt][1:] != obs.hit_mask[srt][:-1], True]
+    last = np.r_[obs.hit_mask[srt][1:] != obs.hit_mask[srt][:-1], True] if len(srt) else np.zeros(0, bool)
     centre = np.full(q, -1, np.int64)
     centre[obs.hit_mask[srt][last]] = obs.hit_node[srt][last]
 
@@ -194,7 +199,8 @@ def vote(obs: Observations, *, overlap_threshold: float, negative_min_labelled: 
                 + _rowdot(mem_f, lab, eb, ea) - _rowdot(mem, touch_lab, eb, ea))
     return Votes(edge_a=ea, edge_b=eb, positive=positive.astype(np.int64), negative=negative,
                  member_count=np.bincount(obs.hit_node[member], minlength=s),
-                 labelled_count=np.bincount(obs.vis_node[lab_ok], minlength=s))
+                 labelled_count=np.bincount(obs.vis_node[lab_ok], minlength=s),
+                 member=mem, labelled=lab, touch=touch_lab, mask_frame=obs.mask_frame)
 
 
 def cluster(votes: Votes, num_nodes: int, *, min_member_ratio: float,
@@ -206,14 +212,90 @@ def cluster(votes: Votes, num_nodes: int, *, min_member_ratio: float,
     is positive and that got at least `min_edge_votes` +1s (one frame is no evidence).
     """
     s = int(num_nodes)
-    thing = (votes.member_count > 0) & (
-        votes.member_count >= min_member_ratio * np.maximum(votes.labelled_count, 1))
+    thing = thing_nodes(votes, min_member_ratio=min_member_ratio)
     keep = ((votes.positive > votes.negative) & (votes.positive >= min_edge_votes)
             & thing[votes.edge_a] & thing[votes.edge_b])
     g = sp.coo_matrix((np.ones(int(keep.sum())), (votes.edge_a[keep], votes.edge_b[keep])),
                       shape=(s, s))
     _, comp = csgraph.connected_components(g, directed=False)
     return compact_labels(np.where(thing, comp, -1), min_size=min_instance_nodes)
+
+
+CLUSTERINGS = ("components", "agglomerative")
+
+
+def thing_nodes(votes: Votes, *, min_member_ratio: float) -> np.ndarray:
+    """bool [S]: members of a mask in >= min_member_ratio of the frames that see and label them."""
+    return (votes.member_count > 0) & (
+        votes.member_count >= min_member_ratio * np.maximum(votes.labelled_count, 1))
+
+
+def agglomerate(votes: Votes, num_nodes: int, *, min_member_ratio: float,
+                min_instance_nodes: int, min_edge_votes: int = 1,
+                max_rounds: int = 200) -> np.ndarray:
+    """3D instance int64 [S] like `cluster`, by merging groups of nodes on mask-level votes.
+
+    Connected components are single linkage: one superface that straddles two touching
+    objects (their fronts are coplanar, so the normals cannot split them) carries positive
+    edges to both and fuses them. Here every thing mask votes once on every pair of node
+    groups: +1 if both have a member in it, -1 if one has and the other is seen and
+    labelled in that frame without touching the mask. Each round merges the mutually best
+    pairs (score > 0 and at least min_edge_votes +1s) among groups joined by a kept node
+    edge, then re-counts the votes of the merged groups, so a straddler that joins one side
+    brings that side's -1s from the other object's masks along.
+    """
+    s = int(num_nodes)
+    thing = thing_nodes(votes, min_member_ratio=min_member_ratio)
+    keep = ((votes.positive > votes.negative) & (votes.positive >= min_edge_votes)
+            & thing[votes.edge_a] & thing[votes.edge_b])
+    ea, eb = votes.edge_a[keep], votes.edge_b[keep]
+    group = np.arange(s)
+    frames = votes.labelled.shape[1]
+    mask_to_frame = sp.csr_matrix((np.ones(votes.mask_frame.size), (
+        np.arange(votes.mask_frame.size), votes.mask_frame)), shape=(votes.mask_frame.size, frames))
+    for _ in range(max_rounds):
+        ga, gb = group[ea], group[eb]
+        cand = ga != gb
+        if not cand.any():
+            break
+        pair = np.unique(np.stack([np.minimum(ga[cand], gb[cand]),
+                                   np.maximum(ga[cand], gb[cand])], 1), axis=0)
+        assign = sp.csr_matrix((np.ones(s), (np.arange(s), group)), shape=(s, s))
+        mem = ((assign.T @ votes.member) > 0).astype(np.int64).tocsr()  # [G, Q] any member
+        lab = ((assign.T @ votes.labelled) > 0).astype(np.int64).tocsr()  # [G, F]
+        tch = ((assign.T @ votes.touch) > 0).astype(np.int64).tocsr()  # [G, Q]
+        mem_f = (mem @ mask_to_frame).tocsr()  # [G, F] masks with a member, per frame
+        a, b = pair[:, 0], pair[:, 1]
+        pos = _rowdot(mem, mem, a, b)
+        neg = (_rowdot(mem_f, lab, a, b) - _rowdot(mem, tch, a, b)
+               + _rowdot(mem_f, lab, b, a) - _rowdot(mem, tch, b, a))
+        score = (pos - neg).astype(np.float64)
+        ok = (score > 0) & (pos >= min_edge_votes)
+        if not ok.any():
+            break
+        a, b, score = a[ok], b[ok], score[ok]
+        # each group's best partner (ties: the lower partner id), merged when mutual
+        both = np.concatenate([a, b])
+        other = np.concatenate([b, a])
+        sc = np.concatenate([score, score])
+        order = np.lexsort((other, -sc, both))
+        first = np.r_[True, both[order][1:] != both[order][:-1]]
+        best = np.full(s, -1, np.int64)
+        best[both[order][first]] = other[order][first]
+        mutual = best[a] == b
+        mutual &= best[b] == a
+        if not mutual.any():
+            break
+        group = np.where(np.isin(group, b[mutual]),
+                         _merge_target(s, b[mutual], a[mutual])[group], group)
+    return compact_labels(np.where(thing, group, -1), min_size=min_instance_nodes)
+
+
+def _merge_target(s: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """int64 [s]: group id -> the id it merges into (disjoint pairs src -> dst; else itself)."""
+    out = np.arange(s)
+    out[src] = dst
+    return out
 
 
 def compact_labels(label: np.ndarray, *, min_size: int = 1,

@@ -90,7 +90,7 @@ def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float
     count = np.bincount(inv.reshape(-1), weights=obs.hit_count[sel], minlength=key.size)
     node, ids = key // n1, key % n1
     srt = np.lexsort((-ids, count, node))
-    last = np.r_[node[srt][1:] != node[srt][:-1], True]
+    last = np.r_[node[srt][1:] != node[srt][:-1], True] if len(srt) else np.zeros(0, bool)
     out = np.zeros(s, np.int64)
     labelled = np.bincount(obs.vis_node, weights=obs.vis_labelled, minlength=s)
     best_node = node[srt][last]

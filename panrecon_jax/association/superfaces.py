@@ -48,6 +48,38 @@ def edge_weights(vertices: np.ndarray, normals: np.ndarray, edges: np.ndarray) -
     return np.where(convex, w * w, w)
 
 
+def mask_cut_fraction(vertices: np.ndarray, edges: np.ndarray, K: np.ndarray, c2w: np.ndarray,
+                      depth, instances, *, tol: float, stride: int = 1,
+                      rendered_depth=None) -> np.ndarray:
+    """float64 [E]: the share of frames whose masks put an edge's two ends in different masks.
+
+    Counted over the frames that see both ends (visibility.seen_vertices) with at least one
+    end inside a mask: ends in two masks, or in a mask and in none, cut the edge; ends in one
+    mask keep it whole. Edges no such frame saw get 0. Normals cannot split the coplanar
+    fronts of two touching cabinets; the masks of the frames that see them apart can.
+    vertices float64 [V, 3] m; edges int [E, 2]; K [F, 3, 3]; c2w [F, 4, 4]; depth [F, H, W] m;
+    instances: per-frame instance maps int [H, W] (0 = no mask).
+    """
+    from panrecon_jax.association import visibility
+
+    a, b = edges[:, 0], edges[:, 1]
+    cut = np.zeros(edges.shape[0], np.int64)
+    total = np.zeros(edges.shape[0], np.int64)
+    cols = visibility.columns(vertices)
+    for f in range(len(instances)):
+        d = visibility.merged_depth(depth[f], None if rendered_depth is None
+                                    else rendered_depth[f])[::stride, ::stride]
+        idx, pix, _ = visibility.seen_vertices(cols, visibility.scaled_intrinsics(K[f], stride),
+                                               c2w[f], d, tol=tol)
+        inst = np.full(vertices.shape[0], -1, np.int64)
+        inst[idx] = np.asarray(instances[f])[::stride, ::stride].reshape(-1)[pix]
+        ia, ib = inst[a], inst[b]
+        counted = (ia >= 0) & (ib >= 0) & ((ia > 0) | (ib > 0))
+        total += counted
+        cut += counted & (ia != ib)
+    return cut / np.maximum(total, 1)
+
+
 def felzenszwalb_segments(num_vertices: int, edges: np.ndarray, weights: np.ndarray, *,
                           k: float, min_size: int) -> np.ndarray:
     """Segment id int64 [V] in 0..S-1 of every vertex (FH 2004 with a minimum segment size).

@@ -54,6 +54,19 @@ def observed_part(gt_mesh: trimesh.Trimesh, *, K: np.ndarray, c2w: np.ndarray, d
     return out
 
 
+def observed_gt_in_run_ids(scene, registry, *, margin_m: float = 0.05) -> trimesh.Trimesh:
+    """observed_part of scene.gt_mesh with semantic ids of `registry` (the prompt's class list;
+    unprompted classes -> 0) and instance ids on thing classes only."""
+    g = scene.gt_mesh
+    sem = registry.remap_table(scene.classes)[np.asarray(g.vertex_attributes["semantic"], np.int64)]
+    inst = np.asarray(g.vertex_attributes["instance"], np.int64)
+    gt = trimesh.Trimesh(np.asarray(g.vertices), np.asarray(g.faces), process=False)
+    gt.vertex_attributes = {"semantic": sem,
+                            "instance": np.where(registry.thing_mask()[sem], inst, 0)}
+    return observed_part(gt, K=scene.K, c2w=scene.c2w,
+                         depth=lambda i: np.asarray(scene.depth[i], np.float32), margin_m=margin_m)
+
+
 def _scores(pred_sem, pred_inst, gt_sem, gt_inst, *, num_classes, thing, protocol):
     sem = miou_macc(confusion(pred_sem, gt_sem, num_classes))
     cov = coverage(pred_inst, gt_inst, gt_valid=thing[gt_sem] & (gt_inst > 0))

@@ -198,7 +198,7 @@ def _raster_chunk(sel, tri, bb_lo, bb_hi, counts, face_z, face_rgb, width, zbuf,
     # Highest candidate per pixel, then against what the buffer already holds.
     order = np.lexsort((z, pix))
     pix, z, rgb = pix[order], z[order], rgb[order]
-    last = np.r_[pix[1:] != pix[:-1], True]
+    last = np.r_[pix[1:] != pix[:-1], True] if len(pix) else np.zeros(0, bool)
     pix, z, rgb = pix[last], z[last], rgb[last]
     win = z > zbuf[pix]
     zbuf[pix[win]] = z[win]

@@ -79,7 +79,8 @@ def fibonacci_sphere(n: int) -> np.ndarray:
 
 
 def sdf_geometric_init(key: jax.Array, *, n_pos: int, n_feat: int, hidden: int, layers: int,
-                       n_out: int, radius: float, inside_out: bool) -> Params:
+                       n_out: int, radius: float, inside_out: bool,
+                       plane: tuple[float, float, float, float] | None = None) -> Params:
     """SDF MLP initialised to a sphere of `radius` (geometric init, after Atzmon & Lipman).
 
     Input is [x_n (n_pos = 3), grid features (n_feat)]; output is [sdf, n_out - 1 features].
@@ -89,8 +90,14 @@ def sdf_geometric_init(key: jax.Array, *, n_pos: int, n_feat: int, hidden: int, 
     random one); deeper MLPs use SAL's random init. inside_out=False gives |x| - r (negative
     inside, the object convention); inside_out=True gives r - |x| (positive inside), so
     cameras that look at a room from within start in free space.
+
+    plane = (n_x, n_y, n_z, d), |n| = 1, gives the half-space SDF n . x - d instead (positive
+    above the plane): the ground prior of outdoor scenes, whose cameras a sphere cannot hold.
     """
     dims = (n_pos + n_feat,) + (hidden,) * layers + (n_out,)
+    if plane is not None:
+        return _plane_init(keys=jax.random.split(key, len(dims)), dims=dims, n_pos=n_pos,
+                           plane=plane)
     keys = jax.random.split(key, len(dims))
     out = []
     for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:])):
@@ -114,6 +121,33 @@ def sdf_geometric_init(key: jax.Array, *, n_pos: int, n_feat: int, hidden: int, 
             w, b = w.at[:, 0].multiply(-1.0), b.at[0].multiply(-1.0)
         out.append({"w": w, "b": b})
     return out
+
+
+def _plane_init(*, keys, dims: tuple[int, ...], n_pos: int,
+                plane: tuple[float, float, float, float]) -> Params:
+    """One hidden layer of +-(n . x - d - o_k) unit pairs: softplus(u) - softplus(-u) = u
+    exactly, so the SDF is the plane for any beta; the offsets o_k (spread over the box,
+    summing to zero) put every pair's kink elsewhere, so the units do not stay identical."""
+    if len(dims) != 3 or n_pos != 3 or dims[1] % 2:
+        raise ValueError("the ground-plane SDF init needs field.sdf_layers = 1, an even "
+                         f"field.sdf_hidden and 3-d positions, got hidden dims {dims[1:-1]}")
+    n = np.asarray(plane[:3], np.float64)
+    if not np.isclose(np.linalg.norm(n), 1.0, atol=1e-3):
+        raise ValueError(f"ground plane normal must be a unit vector, got {plane[:3]}")
+    d_in, hidden, d_out = dims
+    pairs = hidden // 2
+    offsets = np.linspace(-1.0, 1.0, pairs)
+    sign = np.concatenate([np.ones(pairs), -np.ones(pairs)])
+    w1 = np.zeros((d_in, hidden))
+    w1[:3] = n[:, None] * sign[None, :]
+    b1 = sign * (-float(plane[3]) - np.concatenate([offsets, offsets]))
+    w2 = np.zeros((hidden, d_out))
+    w2[:, 0] = sign / pairs
+    b2 = np.zeros(d_out)
+    b2[0] = offsets.mean()
+    noise = jax.random.normal(keys[1], (hidden, d_out), jnp.float32) * 1e-4  # keys may be traced
+    return [{"w": jnp.asarray(w1, jnp.float32), "b": jnp.asarray(b1, jnp.float32)},
+            {"w": jnp.asarray(w2, jnp.float32) + noise, "b": jnp.asarray(b2, jnp.float32)}]
 
 
 def sh_encoding(dirs: jax.Array, degree: int) -> jax.Array:

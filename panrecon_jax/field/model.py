@@ -44,6 +44,7 @@ from panrecon_jax.field.rays import Rays, image_rays
 from panrecon_jax.field.sampling import SamplingSpec
 
 UNKNOWN_LOGIT = -1e4  # semantic column 0 (unknown): never the argmax, ~0 probability
+BACKGROUNDS = ("none", "sky")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +73,8 @@ class FieldSpec:
     sphere_init_radius: float
     sphere_inside_out: bool
     semantic_feature_grad: float = 0.0
+    background: str = "none"  # none | sky: rays that hit nothing take a learned colour of their direction
+    label_samples: int = 0  # label heads at the top-k weighted samples of a ray (0 = all)
 
     @classmethod
     def from_config(cls, cfg) -> "FieldSpec":
@@ -93,9 +96,20 @@ class FieldSpec:
                 max_instances=int(cfg.max_instances), init_s0=float(cfg.init_s0),
                 sphere_init_radius=float(cfg.sphere_init_radius),
                 sphere_inside_out=bool(cfg.get("sphere_inside_out", True)),
-                semantic_feature_grad=float(cfg.get("semantic_feature_grad", 0.0)))
+                semantic_feature_grad=float(cfg.get("semantic_feature_grad", 0.0)),
+                background=str(cfg.get("background", "none")),
+                label_samples=int(cfg.get("label_samples", 0)))
         except (AttributeError, KeyError) as e:
             raise ValueError(f"config.field is missing a key: {e}") from None
+
+    def __post_init__(self):
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"config.field.background must be one of {BACKGROUNDS}, "
+                             f"got {self.background!r}")
+
+    def sky_dims(self) -> tuple[int, ...]:
+        """SH(view dir) -> rgb logits: one linear layer, smooth over the sphere like a sky."""
+        return (self.dir_degree ** 2, 3)
 
     def sdf_dims(self) -> tuple[int, ...]:
         return (3 + self.geometry.out_dim,) + (self.sdf_hidden,) * self.sdf_layers + \
@@ -120,35 +134,41 @@ class FieldSpec:
 
 
 def init_field(key: jax.Array, field_cfg, *, num_classes: int = 0, num_instances: int = 0,
-               labels: bool = False) -> dict:
+               labels: bool = False,
+               ground_plane: tuple[float, float, float, float] | None = None) -> dict:
     """Params of a fresh field (SDF a sphere); label branches only when labels=True.
 
     num_classes C (ids 1..C); num_instances = instance slots incl. slot 0 (0 = field_cfg's
-    max_instances).
+    max_instances). ground_plane (n_x, n_y, n_z, d) in normalised units, |n| = 1: the SDF
+    starts as n . x_n - d instead (data/ground.py).
     """
+    plane = None if ground_plane is None else tuple(float(v) for v in ground_plane)
     return _init_fn(FieldSpec.from_config(field_cfg), int(num_classes), int(num_instances),
-                    bool(labels))(key)
+                    bool(labels), plane)(key)
 
 
 @functools.lru_cache(maxsize=16)
-def _init_fn(spec: FieldSpec, num_classes: int, num_instances: int, labels: bool):
+def _init_fn(spec: FieldSpec, num_classes: int, num_instances: int, labels: bool,
+             plane: tuple[float, float, float, float] | None):
     """init_field as one jitted function (op-by-op init compiles dozens of tiny kernels)."""
     return jax.jit(functools.partial(_init, spec=spec, num_classes=num_classes,
-                                     num_instances=num_instances, labels=labels))
+                                     num_instances=num_instances, labels=labels, plane=plane))
 
 
 def _init(key: jax.Array, *, spec: FieldSpec, num_classes: int, num_instances: int,
-          labels: bool) -> dict:
+          labels: bool, plane: tuple[float, float, float, float] | None) -> dict:
     k = jax.random.split(key, 8)
     params = {
         "grid": {"geometry": init_table(k[0], spec.geometry), "color": init_table(k[1], spec.color)},
         "sdf": heads.sdf_geometric_init(
             k[2], n_pos=3, n_feat=spec.geometry.out_dim, hidden=spec.sdf_hidden,
             layers=spec.sdf_layers, n_out=1 + spec.geo_feature_dim,
-            radius=spec.sphere_init_radius, inside_out=spec.sphere_inside_out),
+            radius=spec.sphere_init_radius, inside_out=spec.sphere_inside_out, plane=plane),
         "color": heads.mlp_init(k[3], spec.color_dims()),
         "xi": {"s0": jnp.asarray(spec.init_s0, jnp.float32)},
     }
+    if spec.background == "sky":
+        params["sky"] = heads.mlp_init(k[5], spec.sky_dims())
     if labels:
         params = add_label_branches(k[4], params, spec, num_classes=num_classes,
                                     num_instances=num_instances)
@@ -229,22 +249,35 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
                           (normal, False)], jax.nn.relu))
     out = {"sdf": s, "grad": grad, "rgb": rgb}
     if labels:
-        if not has_labels(params):
-            raise ValueError("query(labels=True) needs params with semantic and instance "
-                             "branches (init_field(labels=True) or add_label_branches)")
-        psi_s = encode_t(params["grid"]["semantic"], _to01(x_n), spec.semantic)
-        feature = heads.mlp_apply_parts(
-            params["semantic"]["distill"],
-            [(psi_s, True), (jax.lax.stop_gradient(psi_g), True)], jax.nn.relu)
-        logits = heads.mlp_apply(params["semantic"]["classify"],
-                                 scale_grad(feature, spec.semantic_feature_grad), jax.nn.relu)
-        out["semantic_logits"] = jnp.concatenate(
-            [jnp.full_like(logits[:, :1], UNKNOWN_LOGIT), logits], axis=-1)
-        out["feature"] = feature
-        psi_i = encode_t(params["grid"]["instance"], _to01(x_n), spec.instance)
-        out["instance_logits"] = heads.mlp_apply_parts(params["instance"], [(psi_i, True)],
-                                                       jax.nn.relu)
+        out.update(label_heads(params, x_n, spec, psi_g=psi_g))
     return out
+
+
+def label_heads(params: dict, x_n: jax.Array, field_cfg, *,
+                psi_g: jax.Array | None = None) -> dict:
+    """semantic_logits [M, C + 1], feature [M, D], instance_logits [M, I] at x_n [M, 3].
+
+    psi_g: the geometry encoding at x_n if already computed (feature-major [L*F, M]); it
+    reaches the distiller detached either way, so labels never bend the geometry.
+    """
+    spec = FieldSpec.from_config(field_cfg)
+    if not has_labels(params):
+        raise ValueError("label heads need params with semantic and instance branches "
+                         "(init_field(labels=True) or add_label_branches)")
+    if psi_g is None:
+        psi_g = encode_t(params["grid"]["geometry"], _to01(x_n), spec.geometry)
+    psi_s = encode_t(params["grid"]["semantic"], _to01(x_n), spec.semantic)
+    feature = heads.mlp_apply_parts(
+        params["semantic"]["distill"],
+        [(psi_s, True), (jax.lax.stop_gradient(psi_g), True)], jax.nn.relu)
+    logits = heads.mlp_apply(params["semantic"]["classify"],
+                             scale_grad(feature, spec.semantic_feature_grad), jax.nn.relu)
+    psi_i = encode_t(params["grid"]["instance"], _to01(x_n), spec.instance)
+    return {"semantic_logits": jnp.concatenate(
+                [jnp.full_like(logits[:, :1], UNKNOWN_LOGIT), logits], axis=-1),
+            "feature": feature,
+            "instance_logits": heads.mlp_apply_parts(params["instance"], [(psi_i, True)],
+                                                     jax.nn.relu)}
 
 
 def scale_grad(x: jax.Array, factor: float) -> jax.Array:
@@ -281,32 +314,56 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
     k_coarse, k_imp = (None, None) if key is None else jax.random.split(key)
     xi = render.inv_s(params["xi"]["s0"])
     t_c = sampling.coarse_samples(rays, k_coarse, sp)
-    q = _query_rays(params, rays, t_c, spec, labels)
+    n_total = t_c.shape[1] + sp.n_importance
+    label_top = labels and 0 < spec.label_samples < n_total
+    q = _query_rays(params, rays, t_c, spec, labels and not label_top)
     t = t_c
     if sp.n_importance:
         w_c = render.weights_from_alpha(render.neus_alpha(jax.lax.stop_gradient(q["sdf"]),
                                                           jax.lax.stop_gradient(xi)))
         t_i = sampling.importance_samples(t_c, w_c, sp.n_importance, k_imp)
-        q_i = _query_rays(params, rays, t_i, spec, labels)
+        q_i = _query_rays(params, rays, t_i, spec, labels and not label_top)
         t = jnp.concatenate([t_c, t_i], axis=-1)
         order = jnp.argsort(t, axis=-1)
         t = jnp.take_along_axis(t, order, axis=-1)
         q = {k: _take_samples(jnp.concatenate([q[k], q_i[k]], axis=1), order) for k in q}
     w = render.weights_from_alpha(render.neus_alpha(q["sdf"], xi))
     normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True), 1e-6)
+    acc = jnp.sum(w, axis=-1)
+    rgb = render.composite(w, q["rgb"])
+    if "sky" in params:
+        rgb = rgb + (1.0 - acc)[:, None] * sky_color(params, rays.direction, spec)
     out = {
         "depth": render.composite_scalar(w, render.interval_midpoints(t)),
-        "rgb": render.composite(w, q["rgb"]),
-        "acc": jnp.sum(w, axis=-1),
+        "rgb": rgb,
+        "acc": acc,
         "normal": render.composite(w, normal),
         "t": t, "weights": w, "sdf": q["sdf"], "grad": q["grad"],
     }
     if labels:
         w_det = jax.lax.stop_gradient(w)
-        out["semantic"] = render.composite(w_det, jax.nn.softmax(q["semantic_logits"], axis=-1))
-        out["instance"] = render.composite(w_det, jax.nn.softmax(q["instance_logits"], axis=-1))
-        out["feature"] = render.composite(w_det, q["feature"])
+        if label_top:  # label heads only where the (detached) weight is: the top samples
+            w_det, top = jax.lax.top_k(w_det, spec.label_samples)
+            t_top = jnp.take_along_axis(t, top, axis=-1)
+            x = rays.origin[:, None, :] + t_top[..., None] * rays.direction[:, None, :]
+            r_, k_ = t_top.shape
+            lab = label_heads(params, x.reshape(r_ * k_, 3), spec)
+            lab = {k: v.reshape((r_, k_) + v.shape[1:]) for k, v in lab.items()}
+        else:
+            lab = q
+        out["semantic"] = render.composite(w_det, jax.nn.softmax(lab["semantic_logits"], axis=-1))
+        out["instance"] = render.composite(w_det, jax.nn.softmax(lab["instance_logits"], axis=-1))
+        out["feature"] = render.composite(w_det, lab["feature"])
     return out
+
+
+def sky_color(params: dict, dirs: jax.Array, field_cfg) -> jax.Array:
+    """float32 [R, 3] in [0, 1]: the background of rays dirs [R, 3] (any length) that pass
+    through everything; outdoor scenes have a sky no depth sensor returns."""
+    spec = FieldSpec.from_config(field_cfg)
+    view = dirs / jnp.maximum(jnp.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
+    return jax.nn.sigmoid(heads.mlp_apply(params["sky"], heads.sh_encoding(view, spec.dir_degree),
+                                          jax.nn.relu))
 
 
 def _take_samples(v: jax.Array, order: jax.Array) -> jax.Array:

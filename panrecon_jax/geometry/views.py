@@ -80,16 +80,12 @@ def query_points(params: dict, points: np.ndarray, norm: SceneNorm, field_cfg, *
     """
     spec = FieldSpec.from_config(field_cfg)
     fn = _point_heads(spec, bool(labels), view_dirs is None)
-    x_n = norm.to_normalized(np.asarray(points, np.float64)).astype(np.float32)
-    n = len(x_n)
-    pad = (-n) % chunk
-    x_pad = np.concatenate([x_n, np.zeros((pad, 3), np.float32)])
-    d_pad = x_pad if view_dirs is None else np.concatenate(
-        [np.asarray(view_dirs, np.float32), np.ones((pad, 3), np.float32)])
-    parts = [jax.device_get(fn(params, jnp.asarray(x_pad[i:i + chunk]),
-                               jnp.asarray(d_pad[i:i + chunk])))
-             for i in range(0, n + pad, chunk)]
-    return {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
+    x_n = norm.to_normalized(np.asarray(points, np.float64).reshape(-1, 3)).astype(np.float32)
+    dirs = x_n if view_dirs is None else np.asarray(view_dirs, np.float32).reshape(-1, 3)
+    if not len(x_n):  # one dummy point gives the keys and trailing shapes
+        one = jax.device_get(fn(params, jnp.zeros((1, 3)), jnp.ones((1, 3))))
+        return {k: v[:0] for k, v in one.items()}
+    return _in_chunks(lambda x, d: fn(params, x, d), np.arange(len(x_n)), chunk, x_n, dirs)
 
 
 def vertex_labels(params: dict, vertices: np.ndarray, norm: SceneNorm, field_cfg,
@@ -191,6 +187,41 @@ def _put(full: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     return out
 
 
+def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
+                 uv: np.ndarray, *, near_m: float = 0.05, n_steps: int = 96,
+                 chunk: int = 8192) -> tuple[SurfaceHits, np.ndarray]:
+    """Sphere-traced hits of pixels uv float [P, 2] of one camera, and their world rays [P, 3].
+
+    hits.t is the z-depth in metres of each hit (rays are K^-1 [u, v, 1], so t is z); rays
+    that leave the scene box first miss.
+    """
+    spec = FieldSpec.from_config(field_cfg)
+    d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
+    origin = (np.asarray(c2w, np.float64)[:3, 3] - norm.center) / norm.scale
+    dirs = d_world / norm.scale
+    far = np.asarray(box_exit(jnp.asarray(origin, jnp.float32)[None],
+                              jnp.asarray(dirs, jnp.float32)))
+    hits = trace_rays(params, spec, np.broadcast_to(origin, (len(uv), 3)), dirs, near_m, far,
+                      n_steps=n_steps, chunk=chunk, tol=1e-4)  # 1e-4 x scale: < 1 mm indoors
+    return hits, d_world
+
+
+def fill_depth_holes(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
+                     depth: np.ndarray) -> np.ndarray:
+    """float32 [H, W] z-depth m: `depth` with its holes (<= 0) sphere-traced from the field.
+
+    Only the hole pixels are traced; those whose ray hits nothing (sky) stay 0.
+    """
+    depth = np.asarray(depth, np.float32)
+    holes = np.flatnonzero(~(depth > 0).reshape(-1))
+    out = depth.reshape(-1).copy()
+    if holes.size:
+        uv = camera.pixel_grid(*depth.shape).reshape(-1, 2)[holes]
+        hits, _ = trace_pixels(params, norm, field_cfg, K, c2w, uv)
+        out[holes] = np.where(hits.hit, hits.t, 0.0)
+    return out.reshape(depth.shape)
+
+
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
                       near_m: float = 0.05, n_steps: int = 96, chunk: int = 8192,
                       instance_class: np.ndarray | None = None):
@@ -204,19 +235,17 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
 
     def render(K, c2w, height, width):
         uv = camera.pixel_grid(height, width).reshape(-1, 2)
-        d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
-        origin = (np.asarray(c2w, np.float64)[:3, 3] - norm.center) / norm.scale
         n = len(uv)
-        dirs = d_world / norm.scale
-        far = np.asarray(box_exit(jnp.asarray(origin, jnp.float32)[None],
-                                  jnp.asarray(dirs, jnp.float32)))
-        hits = trace_rays(params, spec, np.broadcast_to(origin, (n, 3)), dirs, near_m, far,
-                          n_steps=n_steps, chunk=chunk, tol=1e-4)  # 1e-4 x scale: < 1 mm
+        hits, d_world = trace_pixels(params, norm, spec, K, c2w, uv, near_m=near_m,
+                                     n_steps=n_steps, chunk=chunk)
         t, hit, p = hits.t, hits.hit, hits.points
         world = norm.to_world(p[hit])
         q = query_points(params, world, norm, spec, view_dirs=d_world[hit], labels=labels)
         rgb = np.zeros((n, 3), np.float32)
         rgb[hit] = q["rgb"]
+        if "sky" in params and not hit.all():
+            rgb[~hit] = np.asarray(model.sky_color(params, jnp.asarray(d_world[~hit], jnp.float32),
+                                                   spec))
         out = {"rgb": rgb.reshape(height, width, 3),
                "depth": np.where(hit, t, 0.0).astype(np.float32).reshape(height, width)}
         if labels:

@@ -35,20 +35,42 @@ class NonFiniteLoss(FloatingPointError):
     """The loss became NaN or inf; the message names the step range."""
 
 
-def initial_params(config, stage: int, *, init_params: dict | None = None) -> dict:
+def initial_params(config, stage: int, *, init_params: dict | None = None,
+                   ground_plane: tuple[float, ...] | None = None) -> dict:
     """Stage 1: a fresh field. Stage 2: init_params (stage 1's) with label branches added,
-    or a fresh labelled field when config.train.stage2_init == 'scratch' or none given."""
+    or a fresh labelled field when config.train.stage2_init == 'scratch' or none given.
+    ground_plane: the normalised plane a fresh SDF starts as (sdf_init_plane), else a sphere."""
     key = jax.random.PRNGKey(int(config.seed))
     labels = stage == 2
     num_classes = class_registry(config).num_classes if labels else 0
     if init_params is None or (labels and config.train.stage2_init == "scratch"):
         return init_field(key, config.field, num_classes=num_classes,
-                          num_instances=int(config.field.max_instances), labels=labels)
+                          num_instances=int(config.field.max_instances), labels=labels,
+                          ground_plane=ground_plane)
     if labels and not has_labels(init_params):
         return add_label_branches(jax.random.fold_in(key, 2), init_params, config.field,
                                   num_classes=num_classes,
                                   num_instances=int(config.field.max_instances))
     return init_params
+
+
+def sdf_init_plane(config, data: TrainData, norm) -> tuple[float, ...] | None:
+    """The normalised ground plane a fresh SDF starts as (config.field.sdf_init), or None.
+
+    "sphere": None. "ground_plane": config.field.ground_plane (n_x, n_y, n_z, height_m in
+    world metres), or the plane estimated from data's depth when that is empty.
+    """
+    mode = str(config.field.get("sdf_init", "sphere"))
+    if mode == "sphere":
+        return None
+    if mode != "ground_plane":
+        raise ValueError(f"config.field.sdf_init must be 'sphere' or 'ground_plane', got {mode!r}")
+    from panrecon_jax.data.ground import estimate_ground_plane, plane_to_normalized
+
+    plane_m = tuple(config.field.get("ground_plane", ()) or ())
+    if not plane_m:
+        plane_m = estimate_ground_plane(data.depth, data.K, data.c2w)
+    return plane_to_normalized(plane_m, norm.center, norm.scale)
 
 
 def save_checkpoint(workdir_stage: str | Path, state: TrainState) -> None:
@@ -116,8 +138,9 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     device_data = data.to_device(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
                                  num_instances=int(config.field.max_instances))
     optimizer = optimizer_for(config, stage=stage)
-    state = init_state(initial_params(config, stage, init_params=init_params), optimizer,
-                       int(config.seed))
+    plane = sdf_init_plane(config, data, norm) if stage == 1 else None
+    state = init_state(initial_params(config, stage, init_params=init_params, ground_plane=plane),
+                       optimizer, int(config.seed))
     resumed = load_checkpoint(workdir_stage, state)
     if resumed is not None:
         state = jax.tree.map(jnp.asarray, resumed)

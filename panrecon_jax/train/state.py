@@ -1,8 +1,11 @@
 """The train state pytree and the optimiser with per-group learning rates.
 
 Groups (by the top-level key of the field params, see field/model.py): 'grid' (hash tables,
-lr_grid), 'xi' (NeuS temperature, lr_xi), everything else = decoders (lr_decoder). Each rate
-decays exponentially to lr_decay_final of itself at the last step. Adam with b2 = 0.99 and
+lr_grid), 'xi' (NeuS temperature, lr_xi), everything else = decoders (lr_decoder). The
+geometry table and the SDF head form their own groups at geometry_lr_scale times those
+rates: an Adam step moves the normalised SDF by about lr, which is lr * SceneNorm.scale in
+metres, 3 cm in a room but 90 cm on a 160 m street. Each rate decays exponentially to
+lr_decay_final of itself at the last step. Adam with b2 = 0.99 and
 eps = 1e-15 (Instant-NGP's settings for hash tables, whose rows get sparse gradients).
 """
 
@@ -14,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-GROUPS = ("grid", "decoder", "xi")
+GROUPS = ("grid", "decoder", "xi", "geometry_grid", "geometry_decoder")
 
 
 class TrainState(NamedTuple):
@@ -28,7 +31,14 @@ class TrainState(NamedTuple):
 
 def param_groups(params: dict) -> dict:
     """The group name of every leaf, as a pytree of strings shaped like params."""
-    return {k: jax.tree.map(lambda _: (k if k in ("grid", "xi") else "decoder"), v)
+    def group(top: str, path) -> str:
+        if top == "xi":
+            return "xi"
+        if top == "grid":
+            return "geometry_grid" if path[0].key == "geometry" else "grid"
+        return "geometry_decoder" if top == "sdf" else "decoder"
+
+    return {k: jax.tree_util.tree_map_with_path(lambda p, _, k=k: group(k, p), v)
             for k, v in params.items()}
 
 
@@ -38,8 +48,12 @@ def make_optimizer(train_cfg, total_steps: int) -> optax.GradientTransformation:
     if not 0 < final <= 1:
         raise ValueError(f"config.train.lr_decay_final must be in (0, 1], got {final}")
     steps = max(int(total_steps), 1)
+    geo = float(train_cfg.get("geometry_lr_scale", 1.0))
+    if not geo > 0:
+        raise ValueError(f"config.train.geometry_lr_scale must be > 0, got {geo}")
     rates = {"grid": float(train_cfg.lr_grid), "decoder": float(train_cfg.lr_decoder),
-             "xi": float(train_cfg.lr_xi)}
+             "xi": float(train_cfg.lr_xi), "geometry_grid": geo * float(train_cfg.lr_grid),
+             "geometry_decoder": geo * float(train_cfg.lr_decoder)}
     tx = {g: optax.adam(optax.exponential_decay(lr, transition_steps=steps, decay_rate=final),
                         b1=0.9, b2=0.99, eps=1e-15)
           for g, lr in rates.items()}
