@@ -128,7 +128,7 @@ def get_config() -> ml_collections.ConfigDict:
     # ---------------- train ----------------
     c.train = t = ml_collections.ConfigDict()
     t.stage1_steps = 330  # ours: room -> Chamfer-L1 < 2 cm, F@5cm > 0.95 within 4 min on 2 cores (350: 3.1-4.0 min)
-    t.stage2_steps = 340  # ours: labels on the stage-1 geometry (260: mIoU 70, 360: 75 on the room); the run within 10 min
+    t.stage2_steps = 380  # ours: labels on the stage-1 geometry (340: room mIoU 75.7, PQ^s 72.2); the run within 10 min
     t.steps = -1  # if >= 0, overrides the step count of every stage (quick runs)
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2
@@ -140,6 +140,10 @@ def get_config() -> ml_collections.ConfigDict:
                                                eikonal=1.0, color=30.0, semantic=80.0,
                                                instance=80.0, feature=80.0))
     t.stage2_init = "stage1"  # stage1 | scratch
+    # stage 2 from stage 1 continues the geometry at stage 1's final rate (ours): a restart at
+    # the full rate moved every table entry by ~lr in the first Adam steps and undid stage 1
+    # (room depth L1 0.010 -> 0.125 m at step 50; street 0.17 -> 15 m)
+    t.stage2_geometry_lr_scale = 0.1
     t.log_every = 50
     t.ckpt_every = 500
     t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)

@@ -265,3 +265,23 @@ def test_a_checkpoint_of_another_grid_size_is_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match=r"state\.msgpack.*shapes differ.*geometry"):
         loop.load_params(other, 1, tmp_path)
     assert loop.load_params(config, 1, tmp_path) is not None
+
+
+@pytest.mark.parametrize("init, expect", [("stage1", 0.1), ("scratch", 1.0)])
+def test_stage2_continues_stage1_geometry_at_a_lower_rate(init, expect):
+    """A first Adam step moves each leaf by its rate: stage 2 from stage 1 moves the geometry
+    by stage2_geometry_lr_scale x lr, the fresh label table by the full lr."""
+    config = make_config(**{"train.stage2_init": init, "train.stage2_geometry_lr_scale": 0.1})
+    params = loop.initial_params(config, 2)
+    tx = step_mod.optimizer_for(config, stage=2)
+    grads = jax.tree.map(jnp.ones_like, params)
+    updates, _ = tx.update(grads, tx.init(params), params)
+    lr = float(config.train.lr_grid)
+    np.testing.assert_allclose(np.abs(updates["grid"]["geometry"]).max(), expect * lr, rtol=1e-4)
+    np.testing.assert_allclose(np.abs(updates["grid"]["semantic"]).max(), lr, rtol=1e-4)
+    np.testing.assert_allclose(np.abs(updates["sdf"][0]["w"]).max(),
+                               expect * float(config.train.lr_decoder), rtol=1e-4)
+    s1 = step_mod.optimizer_for(config, stage=1)  # stage 1 is never slowed
+    u1, _ = s1.update(jax.tree.map(jnp.ones_like, loop.initial_params(config, 1)),
+                      s1.init(loop.initial_params(config, 1)))
+    np.testing.assert_allclose(np.abs(u1["grid"]["geometry"]).max(), lr, rtol=1e-4)

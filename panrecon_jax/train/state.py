@@ -42,8 +42,12 @@ def param_groups(params: dict) -> dict:
             for k, v in params.items()}
 
 
-def make_optimizer(train_cfg, total_steps: int) -> optax.GradientTransformation:
-    """Adam per group with exponential decay to lr_decay_final at `total_steps`."""
+def make_optimizer(train_cfg, total_steps: int, *,
+                   geometry_scale: float = 1.0) -> optax.GradientTransformation:
+    """Adam per group with exponential decay to lr_decay_final at `total_steps`.
+
+    geometry_scale: a further factor on the geometry groups (stage 2 from stage 1's geometry).
+    """
     final = float(train_cfg.lr_decay_final)
     if not 0 < final <= 1:
         raise ValueError(f"config.train.lr_decay_final must be in (0, 1], got {final}")
@@ -51,6 +55,9 @@ def make_optimizer(train_cfg, total_steps: int) -> optax.GradientTransformation:
     geo = float(train_cfg.get("geometry_lr_scale", 1.0))
     if not geo > 0:
         raise ValueError(f"config.train.geometry_lr_scale must be > 0, got {geo}")
+    if not geometry_scale > 0:
+        raise ValueError(f"config.train.stage2_geometry_lr_scale must be > 0, got {geometry_scale}")
+    geo *= float(geometry_scale)
     rates = {"grid": float(train_cfg.lr_grid), "decoder": float(train_cfg.lr_decoder),
              "xi": float(train_cfg.lr_xi), "geometry_grid": geo * float(train_cfg.lr_grid),
              "geometry_decoder": geo * float(train_cfg.lr_decoder)}

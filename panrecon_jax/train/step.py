@@ -121,7 +121,11 @@ def _loss_terms(params: dict, data: DeviceData, key: jax.Array, spec: StepSpec) 
 
 @functools.lru_cache(maxsize=8)
 def _optimizer(spec: StepSpec):
-    return make_optimizer(ml_collections.ConfigDict(json.loads(spec.train_json)), spec.total_steps)
+    train = ml_collections.ConfigDict(json.loads(spec.train_json))
+    geometry_scale = 1.0
+    if spec.stage == 2 and str(train.stage2_init) == "stage1":
+        geometry_scale = float(train.get("stage2_geometry_lr_scale", 1.0))
+    return make_optimizer(train, spec.total_steps, geometry_scale=geometry_scale)
 
 
 def optimizer_for(config, *, stage: int):
