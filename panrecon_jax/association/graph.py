@@ -244,6 +244,9 @@ def agglomerate(votes: Votes, num_nodes: int, *, min_member_ratio: float,
     edge, then re-counts the votes of the merged groups, so a straddler that joins one side
     brings that side's -1s from the other object's masks along.
     """
+    if votes.member is None or votes.labelled is None or votes.touch is None:
+        raise ValueError("agglomerate needs the Votes of graph.vote (with member, labelled "
+                         "and touch matrices)")
     s = int(num_nodes)
     thing = thing_nodes(votes, min_member_ratio=min_member_ratio)
     keep = ((votes.positive > votes.negative) & (votes.positive >= min_edge_votes)
