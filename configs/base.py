@@ -133,14 +133,14 @@ def get_config() -> ml_collections.ConfigDict:
     t.batch_rays = 2048  # ours: fixed per-step costs (Adam on the tables) favour bigger batches on CPU
     t.lr_grid = 1e-2
     t.lr_decoder = 2e-4 * 10  # ours: PR++ hard-codes 2e-4 for 20k+ steps; short CPU runs need more
-    t.geometry_lr_scale = 1.0  # x lr_grid / lr_decoder for the geometry table and SDF head (outdoor scales: < 1)
+    t.geometry_lr_scale = 1.0  # x lr_grid / lr_decoder for the geometry table and SDF head (ours; the street keeps 1: 0.3 trained slower)
     t.lr_xi = 1e-2  # ours: PR++ 1e-3 over 20k+ steps; in a few hundred xi barely sharpens
     t.lr_decay_final = 0.1  # exponential decay to this fraction at the last step
     t.weights = ml_collections.ConfigDict(dict(depth=2.5, sdf_near=30.0, sdf_far=10.0,
                                                eikonal=1.0, color=30.0, semantic=80.0,
                                                instance=80.0, feature=80.0))
     t.stage2_init = "stage1"  # stage1 | scratch
-    # stage 2 from stage 1 continues the geometry at stage 1's final rate (ours): a restart at
+    # stage 2 from stage 1 continues the geometry at stage 1's final rate (ours; 0.1 = lr_decay_final): a restart at
     # the full rate moved every table entry by ~lr in the first Adam steps and undid stage 1
     # (room depth L1 0.010 -> 0.125 m at step 50; street 0.17 -> 15 m)
     t.stage2_geometry_lr_scale = 0.1

@@ -146,3 +146,31 @@ def test_depth_holes_are_traced_on_the_field_and_only_the_holes():
     # the init carries 1e-4 weight noise (~1 cm of SDF), stretched along grazing rays
     np.testing.assert_allclose(filled[near_floor], floor[near_floor], rtol=5e-3)
     assert np.all(filled[~kept & (dirs[..., 2] > 0)] == 0)  # the sky stays a hole
+
+
+def test_surface_renders_paint_the_sky_where_rays_miss():
+    import dataclasses
+
+    from panrecon_jax.config import load_config
+    from panrecon_jax.data.scene import SceneNorm
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import surface_render_fn
+    from tests.conftest import REPO
+
+    cfg = load_config(str(REPO / "configs" / "smoke.py"))
+    spec = dataclasses.replace(model.FieldSpec.from_config(cfg.field), sdf_hidden=128,
+                               background="sky")
+    norm = SceneNorm(np.zeros(3), 10.0, -np.full(3, 10.0), np.full(3, 10.0))
+    params = model.init_field(jax.random.PRNGKey(1), spec, ground_plane=(0.0, 0.0, 1.0, 0.0))
+    h, w, f = 12, 16, 15.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # level, along +x
+    c2w[2, 3] = 1.5
+    out = surface_render_fn(params, norm, spec, np.zeros(1, bool), chunk=64)(K, c2w, h, w)
+    miss = out["depth"] == 0
+    assert miss[: h // 2].all() and (~miss[-2:]).all()  # sky above the horizon, floor below
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    dirs = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1) @ c2w[:3, :3].T
+    sky = np.asarray(model.sky_color(params, jnp.asarray(dirs[miss], jnp.float32), spec))
+    np.testing.assert_allclose(out["rgb"][miss], sky, atol=1e-6)

@@ -285,3 +285,17 @@ def test_stage2_continues_stage1_geometry_at_a_lower_rate(init, expect):
     u1, _ = s1.update(jax.tree.map(jnp.ones_like, loop.initial_params(config, 1)),
                       s1.init(loop.initial_params(config, 1)))
     np.testing.assert_allclose(np.abs(u1["grid"]["geometry"]).max(), lr, rtol=1e-4)
+
+
+def test_params_load_from_a_checkpoint_with_another_optimiser_layout(tmp_path):
+    """Export and eval need only the field: a checkpoint written under other optimiser
+    groups (an older version) still gives its params, while resuming it is refused."""
+    config = make_config()
+    state = fresh_state(config)
+    params = jax.tree.map(lambda a: np.asarray(a) + 0.5, jax.device_get(state.params))
+    old = state._replace(params=params, opt_state={"grid": np.zeros(3), "xi": np.zeros(1)})
+    loop.save_checkpoint(tmp_path, old)
+    got = loop.load_params(config, 1, tmp_path)
+    jax.tree.map(np.testing.assert_array_equal, got, params)
+    with pytest.raises(ValueError, match=r"state\.msgpack"):
+        loop.load_checkpoint(tmp_path, fresh_state(config))

@@ -28,6 +28,7 @@ them) are the 3D instances.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Sequence
 
 import numpy as np
@@ -232,7 +233,7 @@ def thing_nodes(votes: Votes, *, min_member_ratio: float) -> np.ndarray:
 
 def agglomerate(votes: Votes, num_nodes: int, *, min_member_ratio: float,
                 min_instance_nodes: int, min_edge_votes: int = 1,
-                max_rounds: int = 200) -> np.ndarray:
+                max_rounds: int = 1000) -> np.ndarray:
     """3D instance int64 [S] like `cluster`, by merging groups of nodes on mask-level votes.
 
     Connected components are single linkage: one superface that straddles two touching
@@ -291,6 +292,9 @@ def agglomerate(votes: Votes, num_nodes: int, *, min_member_ratio: float,
             break
         group = np.where(np.isin(group, b[mutual]),
                          _merge_target(s, b[mutual], a[mutual])[group], group)
+    else:
+        warnings.warn(f"association: agglomeration stopped after max_rounds={max_rounds} "
+                      "rounds with merges left; instances may be split", stacklevel=2)
     return compact_labels(np.where(thing, group, -1), min_size=min_instance_nodes)
 
 

@@ -55,7 +55,9 @@ def estimate_ground_plane(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, *,
     if not level.any():
         raise ValueError("no level plane in the depth points; set field.ground_plane explicitly")
     n, h = n[level], h[level]
-    count = (np.abs(pts @ n.T - h[None, :]) < inlier_m).sum(axis=0)
+    p32 = pts.astype(np.float32)
+    count = np.concatenate([(np.abs(p32 @ n[i:i + 32].T.astype(np.float32) - h[None, i:i + 32])
+                             < inlier_m).sum(axis=0) for i in range(0, len(n), 32)])
     best = int(np.argmax(count))
     on = pts[np.abs(pts @ n[best] - h[best]) < inlier_m]
     centroid = on.mean(axis=0)

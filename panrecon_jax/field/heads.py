@@ -92,7 +92,8 @@ def sdf_geometric_init(key: jax.Array, *, n_pos: int, n_feat: int, hidden: int, 
     cameras that look at a room from within start in free space.
 
     plane = (n_x, n_y, n_z, d), |n| = 1, gives the half-space SDF n . x - d instead (positive
-    above the plane): the ground prior of outdoor scenes, whose cameras a sphere cannot hold.
+    above the plane, up to the 1e-4 output-weight noise every init carries): the ground
+    prior of outdoor scenes, whose cameras a sphere cannot hold.
     """
     dims = (n_pos + n_feat,) + (hidden,) * layers + (n_out,)
     if plane is not None:

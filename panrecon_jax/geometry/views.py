@@ -187,6 +187,11 @@ def _put(full: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _sky_fn(spec: FieldSpec):
+    return jax.jit(lambda params, d: model.sky_color(params, d, spec))
+
+
 def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
                  uv: np.ndarray, *, near_m: float = 0.05, n_steps: int = 96,
                  chunk: int = 8192) -> tuple[SurfaceHits, np.ndarray]:
@@ -244,8 +249,9 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         rgb = np.zeros((n, 3), np.float32)
         rgb[hit] = q["rgb"]
         if "sky" in params and not hit.all():
-            rgb[~hit] = np.asarray(model.sky_color(params, jnp.asarray(d_world[~hit], jnp.float32),
-                                                   spec))
+            miss = np.flatnonzero(~hit)
+            rgb[miss] = _in_chunks(lambda d: _sky_fn(spec)(params, d), miss, chunk,
+                                   d_world.astype(np.float32))
         out = {"rgb": rgb.reshape(height, width, 3),
                "depth": np.where(hit, t, 0.0).astype(np.float32).reshape(height, width)}
         if labels:

@@ -92,25 +92,39 @@ def load_checkpoint(workdir_stage: str | Path, template: TrainState) -> TrainSta
     except Exception as e:  # noqa: BLE001 - name the file whatever went wrong
         raise ValueError(f"{path}: checkpoint does not match this config's train state "
                          f"({type(e).__name__}: {e}); delete it to start over") from None
-    # from_bytes restores whatever shapes were saved: a changed grid or head must not slip by
-    want = jax.tree_util.tree_flatten_with_path(host)[0]
-    got = jax.tree_util.tree_leaves(state)
+    _check_shapes(path, host, state)  # a changed grid or head must not slip by
+    return state
+
+
+def load_params(config, stage: int, workdir_stage: str | Path) -> dict:
+    """Field params of a stage's last checkpoint (for meshing, export, evaluation).
+
+    Only the params are restored, so a checkpoint whose optimiser state has another layout
+    (written before a change of the optimiser's groups) still gives its field.
+    """
+    path = Path(workdir_stage) / CKPT
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no checkpoint of stage {stage}")
+    template = jax.device_get(initial_params(config, stage, init_params=None))
+    try:
+        saved = serialization.msgpack_restore(path.read_bytes())["params"]
+        params = serialization.from_state_dict(template, saved)
+    except Exception as e:  # noqa: BLE001 - name the file whatever went wrong
+        raise ValueError(f"{path}: checkpoint params do not match this config's field "
+                         f"({type(e).__name__}: {e}); delete it to start over") from None
+    _check_shapes(path, template, params)
+    return params
+
+
+def _check_shapes(path: Path, template, restored) -> None:
+    """from_bytes / from_state_dict keep the saved shapes: refuse ones the config does not make."""
+    want = jax.tree_util.tree_flatten_with_path(template)[0]
+    got = jax.tree_util.tree_leaves(restored)
     bad = [f"{jax.tree_util.keystr(k)}: saved {np.shape(g)}, config {np.shape(w)}"
            for (k, w), g in zip(want, got) if np.shape(w) != np.shape(g)]
     if bad:
         raise ValueError(f"{path}: checkpoint shapes differ from this config's train state "
                          f"({'; '.join(bad[:3])}); delete it to start over")
-    return state
-
-
-def load_params(config, stage: int, workdir_stage: str | Path) -> dict:
-    """Field params of a stage's last checkpoint (for meshing, export, evaluation)."""
-    params = initial_params(config, stage, init_params=None)
-    template = init_state(params, optimizer_for(config, stage=stage), int(config.seed))
-    state = load_checkpoint(workdir_stage, template)
-    if state is None:
-        raise FileNotFoundError(f"{Path(workdir_stage) / CKPT}: no checkpoint of stage {stage}")
-    return state.params
 
 
 def _finite(records: list[dict]) -> bool:
@@ -138,7 +152,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     device_data = data.to_device(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
                                  num_instances=int(config.field.max_instances))
     optimizer = optimizer_for(config, stage=stage)
-    plane = sdf_init_plane(config, data, norm) if stage == 1 else None
+    fresh = init_params is None or (stage == 2 and config.train.stage2_init == "scratch")
+    # the plane only shapes a fresh field's values; a checkpoint replaces them anyway
+    plane = (sdf_init_plane(config, data, norm)
+             if fresh and not (workdir_stage / CKPT).is_file() else None)
     state = init_state(initial_params(config, stage, init_params=init_params, ground_plane=plane),
                        optimizer, int(config.seed))
     resumed = load_checkpoint(workdir_stage, state)

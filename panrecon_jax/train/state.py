@@ -3,9 +3,10 @@
 Groups (by the top-level key of the field params, see field/model.py): 'grid' (hash tables,
 lr_grid), 'xi' (NeuS temperature, lr_xi), everything else = decoders (lr_decoder). The
 geometry table and the SDF head form their own groups at geometry_lr_scale times those
-rates: an Adam step moves the normalised SDF by about lr, which is lr * SceneNorm.scale in
-metres, 3 cm in a room but 90 cm on a 160 m street. Each rate decays exponentially to
-lr_decay_final of itself at the last step. Adam with b2 = 0.99 and
+rates (and stage 2 from stage 1 at train.stage2_geometry_lr_scale times that): an Adam
+step moves the normalised SDF by about lr, which is lr * SceneNorm.scale in metres, 3 cm in
+a room but 90 cm on a 160 m street. Each rate decays exponentially to lr_decay_final of
+itself at the last step. Adam with b2 = 0.99 and
 eps = 1e-15 (Instant-NGP's settings for hash tables, whose rows get sparse gradients).
 """
 
