@@ -96,10 +96,9 @@ def sdf_geometric_init(key: jax.Array, *, n_pos: int, n_feat: int, hidden: int, 
     prior of outdoor scenes, whose cameras a sphere cannot hold.
     """
     dims = (n_pos + n_feat,) + (hidden,) * layers + (n_out,)
-    if plane is not None:
-        return _plane_init(keys=jax.random.split(key, len(dims)), dims=dims, n_pos=n_pos,
-                           plane=plane)
     keys = jax.random.split(key, len(dims))
+    if plane is not None:
+        return _plane_init(keys[1], dims=dims, n_pos=n_pos, plane=plane)
     out = []
     for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:])):
         if i + 1 < len(dims) - 1:  # hidden layers
@@ -124,7 +123,7 @@ def sdf_geometric_init(key: jax.Array, *, n_pos: int, n_feat: int, hidden: int, 
     return out
 
 
-def _plane_init(*, keys, dims: tuple[int, ...], n_pos: int,
+def _plane_init(key: jax.Array, *, dims: tuple[int, ...], n_pos: int,
                 plane: tuple[float, float, float, float]) -> Params:
     """One hidden layer of +-(n . x - d - o_k) unit pairs: softplus(u) - softplus(-u) = u
     exactly, so the SDF is the plane for any beta; the offsets o_k (spread over the box,
@@ -146,7 +145,7 @@ def _plane_init(*, keys, dims: tuple[int, ...], n_pos: int,
     w2[:, 0] = sign / pairs
     b2 = np.zeros(d_out)
     b2[0] = offsets.mean()
-    noise = jax.random.normal(keys[1], (hidden, d_out), jnp.float32) * 1e-4  # keys may be traced
+    noise = jax.random.normal(key, (hidden, d_out), jnp.float32) * 1e-4  # key may be traced
     return [{"w": jnp.asarray(w1, jnp.float32), "b": jnp.asarray(b1, jnp.float32)},
             {"w": jnp.asarray(w2, jnp.float32) + noise, "b": jnp.asarray(b2, jnp.float32)}]
 

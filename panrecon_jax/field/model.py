@@ -242,7 +242,7 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
 
     grad, (s, _, psi_g) = jax.grad(geo, has_aux=True)(x_n)
     normal = grad / jnp.maximum(jnp.linalg.norm(grad, axis=-1, keepdims=True), 1e-6)
-    view = dirs_n / jnp.maximum(jnp.linalg.norm(dirs_n, axis=-1, keepdims=True), 1e-12)
+    view = _unit(dirs_n)
     psi_c = encode_t(params["grid"]["color"], _to01(x_n), spec.color)
     rgb = jax.nn.sigmoid(heads.mlp_apply_parts(
         params["color"], [(psi_c, True), (heads.sh_encoding(view, spec.dir_degree), False),
@@ -288,13 +288,18 @@ def scale_grad(x: jax.Array, factor: float) -> jax.Array:
     return x_stop if factor == 0.0 else x_stop + factor * (x - x_stop)
 
 
-def _query_rays(params, rays: Rays, t: jax.Array, spec: FieldSpec, labels: bool) -> dict:
-    """query() at samples t [R, S] of rays; every output reshaped to [R, S, ...]."""
+def _at_samples(fn, rays: Rays, t: jax.Array) -> dict:
+    """fn(x [R*S, 3], dirs [R*S, 3]) -> dict at samples t [R, S] of rays, reshaped to [R, S, ...]."""
     r, s = t.shape
     x = rays.origin[:, None, :] + t[..., None] * rays.direction[:, None, :]
     d = jnp.broadcast_to(rays.direction[:, None, :], x.shape)
-    q = query(params, x.reshape(r * s, 3), d.reshape(r * s, 3), spec, labels=labels)
+    q = fn(x.reshape(r * s, 3), d.reshape(r * s, 3))
     return {k: v.reshape((r, s) + v.shape[1:]) for k, v in q.items()}
+
+
+def _query_rays(params, rays: Rays, t: jax.Array, spec: FieldSpec, labels: bool) -> dict:
+    """query() at samples t [R, S] of rays; every output reshaped to [R, S, ...]."""
+    return _at_samples(lambda x, d: query(params, x, d, spec, labels=labels), rays, t)
 
 
 def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
@@ -344,11 +349,8 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
         w_det = jax.lax.stop_gradient(w)
         if label_top:  # label heads only where the (detached) weight is: the top samples
             w_det, top = jax.lax.top_k(w_det, spec.label_samples)
-            t_top = jnp.take_along_axis(t, top, axis=-1)
-            x = rays.origin[:, None, :] + t_top[..., None] * rays.direction[:, None, :]
-            r_, k_ = t_top.shape
-            lab = label_heads(params, x.reshape(r_ * k_, 3), spec)
-            lab = {k: v.reshape((r_, k_) + v.shape[1:]) for k, v in lab.items()}
+            lab = _at_samples(lambda x, _: label_heads(params, x, spec), rays,
+                              jnp.take_along_axis(t, top, axis=-1))
         else:
             lab = q
         out["semantic"] = render.composite(w_det, jax.nn.softmax(lab["semantic_logits"], axis=-1))
@@ -361,9 +363,14 @@ def sky_color(params: dict, dirs: jax.Array, field_cfg) -> jax.Array:
     """float32 [R, 3] in [0, 1]: the background of rays dirs [R, 3] (any length) that pass
     through everything; outdoor scenes have a sky no depth sensor returns."""
     spec = FieldSpec.from_config(field_cfg)
-    view = dirs / jnp.maximum(jnp.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
-    return jax.nn.sigmoid(heads.mlp_apply(params["sky"], heads.sh_encoding(view, spec.dir_degree),
+    return jax.nn.sigmoid(heads.mlp_apply(params["sky"],
+                                          heads.sh_encoding(_unit(dirs), spec.dir_degree),
                                           jax.nn.relu))
+
+
+def _unit(dirs: jax.Array) -> jax.Array:
+    """dirs [..., 3] of any length as unit vectors (zero stays zero)."""
+    return dirs / jnp.maximum(jnp.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
 
 
 def _take_samples(v: jax.Array, order: jax.Array) -> jax.Array:

@@ -43,7 +43,7 @@ def initial_params(config, stage: int, *, init_params: dict | None = None,
     key = jax.random.PRNGKey(int(config.seed))
     labels = stage == 2
     num_classes = class_registry(config).num_classes if labels else 0
-    if init_params is None or (labels and config.train.stage2_init == "scratch"):
+    if builds_fresh_field(config, stage, init_params):
         return init_field(key, config.field, num_classes=num_classes,
                           num_instances=int(config.field.max_instances), labels=labels,
                           ground_plane=ground_plane)
@@ -52,6 +52,11 @@ def initial_params(config, stage: int, *, init_params: dict | None = None,
                                   num_classes=num_classes,
                                   num_instances=int(config.field.max_instances))
     return init_params
+
+
+def builds_fresh_field(config, stage: int, init_params: dict | None) -> bool:
+    """Whether initial_params makes a new field (not stage 1's with label branches added)."""
+    return init_params is None or (stage == 2 and config.train.stage2_init == "scratch")
 
 
 def sdf_init_plane(config, data: TrainData, norm) -> tuple[float, ...] | None:
@@ -152,10 +157,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     device_data = data.to_device(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
                                  num_instances=int(config.field.max_instances))
     optimizer = optimizer_for(config, stage=stage)
-    fresh = init_params is None or (stage == 2 and config.train.stage2_init == "scratch")
     # the plane only shapes a fresh field's values; a checkpoint replaces them anyway
     plane = (sdf_init_plane(config, data, norm)
-             if fresh and not (workdir_stage / CKPT).is_file() else None)
+             if builds_fresh_field(config, stage, init_params)
+             and not (workdir_stage / CKPT).is_file() else None)
     state = init_state(initial_params(config, stage, init_params=init_params, ground_plane=plane),
                        optimizer, int(config.seed))
     resumed = load_checkpoint(workdir_stage, state)
