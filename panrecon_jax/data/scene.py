@@ -118,6 +118,14 @@ class Scene:
     name: str = "scene"
     outdoor: bool = False
     source: str = ""  # where it came from (a path or a generator), for error messages
+    # Evaluation-only ground truth (docs/conventions.md): exact poses float64 [N, 4, 4] and
+    # exact z-depth [N, H, W] where c2w / depth carry simulated sensor error; None = c2w and
+    # depth are exact. No training stage may read them.
+    gt_c2w: np.ndarray | None = None
+    gt_depth: FrameStack | None = None
+    # Held-out views off the training path (other heights and headings), scored separately;
+    # never trained on and never used to bound the scene.
+    offpath: "Scene | None" = None
     validate: dataclasses.InitVar[bool] = True
 
     def __post_init__(self, validate: bool):
@@ -213,8 +221,11 @@ class Scene:
         self.depth = select_frames(self.depth, keep)
         self.semantic = select_frames(self.semantic, keep)
         self.instance = select_frames(self.instance, keep)
+        self.gt_depth = select_frames(self.gt_depth, keep)
         self.K = self.K[keep]
         self.c2w = self.c2w[keep]
+        if self.gt_c2w is not None:
+            self.gt_c2w = np.asarray(self.gt_c2w, np.float64)[keep]
         self.names = [self.names[i] for i in keep]
 
     # ---- access -------------------------------------------------------------------------
@@ -229,6 +240,16 @@ class Scene:
     @property
     def width(self) -> int:
         return int(self.depth.shape[2])
+
+    @property
+    def eval_c2w(self) -> np.ndarray:
+        """Exact poses for evaluation (culling, GT mesh): gt_c2w where the sensor drifted."""
+        return self.c2w if self.gt_c2w is None else self.gt_c2w
+
+    def eval_depth(self, i: int) -> np.ndarray:
+        """Exact z-depth float32 [H, W] of frame i for evaluation (gt_depth where noisy)."""
+        stack = self.depth if self.gt_depth is None else self.gt_depth
+        return np.asarray(stack[i], np.float32)
 
     @property
     def has_labels(self) -> bool:
