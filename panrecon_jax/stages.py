@@ -232,15 +232,52 @@ def _read_test_render(folder, name: str, height: int, width: int) -> dict | None
             "instance": img["instance_id"].astype(np.int32)}
 
 
-PERCENT_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov", "mesh_miou", "mesh_mcov")
+VIEW_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov")  # 2D scores of a view set
+PERCENT_KEYS = (*VIEW_KEYS, *(f"offpath_{k}" for k in VIEW_KEYS), "mesh_miou", "mesh_mcov")
+
+
+def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tuple]:
+    """PQ^s / mIoU / mCov (fractions) of predicted views against their GT, and the GT.
+
+    mCov is the standard one: IoU over all pixels of the predicted instance, so a
+    prediction that spills onto stuff or void pays for it (docs/metrics.md).
+    """
+    from panrecon_jax.evaluation.instance import coverage
+    from panrecon_jax.evaluation.panoptic import panoptic_quality
+    from panrecon_jax.evaluation.semantic import semantic_metrics
+
+    thing = r.classes.thing_mask()
+    remap = r.classes.remap_table(views.classes)
+    pred_sem = np.stack([p["semantic"] for p in preds])
+    pred_ins = np.stack([p["instance"] for p in preds])
+    gt_sem = remap[np.asarray(views.semantic[:], np.int64)]
+    gt_ins = np.where(thing[gt_sem], np.asarray(views.instance[:], np.int64), 0)
+    pq = panoptic_quality(pred_sem, pred_ins, gt_sem, gt_ins, thing_mask=thing, protocol=protocol)
+    sem = semantic_metrics(pred_sem, gt_sem, r.classes.num_classes)
+    cov = coverage(pred_ins, gt_ins)
+    scores = dict(pq_s=pq["pq"], sq=pq["sq"], rq=pq["rq"], miou=sem["miou"], macc=sem["macc"],
+                  mcov=cov["mcov"], mwcov=cov["mwcov"], pq_th=pq["pq_th"], pq_st=pq["pq_st"],
+                  per_class=pq["per_class"])
+    return scores, (gt_sem, gt_ins)
+
+
+def _offpath_predictions(r, params, views, thing: np.ndarray) -> list[dict]:
+    """Per off-path view 'rgb', 'semantic', 'instance', rendered as config.eval.render."""
+    from panrecon_jax.geometry.views import label_images, surface_render_fn
+
+    ic = _instance_class(r)
+    if str(r.config.eval.render) == "volume":
+        return [label_images(params, views.K[i], views.c2w[i], views.height, views.width, r.norm,
+                             r.config.field, thing, instance_class=ic)
+                for i in range(views.num_frames)]
+    render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic)
+    return [render_fn(views.K[i], views.c2w[i], views.height, views.width)
+            for i in tqdm(range(views.num_frames), desc="off-path views", leave=False)]
 
 
 def run_eval(r) -> None:
     """Held-out test views rendered from the final field, and the exported mesh, against GT."""
-    from panrecon_jax.evaluation.instance import coverage
     from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids
-    from panrecon_jax.evaluation.panoptic import panoptic_quality
-    from panrecon_jax.evaluation.semantic import semantic_metrics
     from panrecon_jax.export.figures import up_from_cameras
     from panrecon_jax.export.meshes import read_labelled_ply
     from panrecon_jax.export.report import make_figures, write_report
@@ -261,23 +298,20 @@ def run_eval(r) -> None:
     test = _test_scene(r)
     comparisons = {}
     if test.num_frames and test.has_labels:
-        remap = r.classes.remap_table(test.classes)
         preds = _test_predictions(r, params, test, thing)
-        pred_sem = np.stack([p["semantic"] for p in preds])
-        pred_ins = np.stack([p["instance"] for p in preds])
-        gt_sem = remap[np.asarray(test.semantic[:], np.int64)]
-        gt_ins = np.where(thing[gt_sem], np.asarray(test.instance[:], np.int64), 0)
-        pq = panoptic_quality(pred_sem, pred_ins, gt_sem, gt_ins, thing_mask=thing,
-                              protocol=protocol)
-        sem = semantic_metrics(pred_sem, gt_sem, r.classes.num_classes)
-        cov = coverage(pred_ins, gt_ins, gt_valid=gt_ins > 0)
-        metrics.update(pq_s=pq["pq"], sq=pq["sq"], rq=pq["rq"], miou=sem["miou"],
-                       macc=sem["macc"], mcov=cov["mcov"], mwcov=cov["mwcov"])
-        details.update(pq_th=pq["pq_th"], pq_st=pq["pq_st"], per_class=pq["per_class"])
+        scores, gt = _view_scores(r, preds, test, protocol)
+        metrics.update({k: scores[k] for k in VIEW_KEYS})
+        details.update(pq_th=scores["pq_th"], pq_st=scores["pq_st"], per_class=scores["per_class"])
         for k in range(min(3, test.num_frames)):
             comparisons[test.names[k]] = (
-                {"rgb": np.asarray(test.rgb[k]), "semantic": gt_sem[k], "instance": gt_ins[k]},
-                {"rgb": preds[k]["rgb"], "semantic": pred_sem[k], "instance": pred_ins[k]})
+                {"rgb": np.asarray(test.rgb[k]), "semantic": gt[0][k], "instance": gt[1][k]},
+                {"rgb": preds[k]["rgb"], "semantic": preds[k]["semantic"],
+                 "instance": preds[k]["instance"]})
+    off = r.scene.offpath
+    if off is not None and off.num_frames and off.has_labels:
+        preds = _offpath_predictions(r, params, off, thing)
+        scores, _ = _view_scores(r, preds, off, protocol)
+        metrics.update({f"offpath_{k}": scores[k] for k in VIEW_KEYS})
     if r.scene.gt_mesh is not None and r.scene.classes is not None:
         gt_mesh = observed_gt_in_run_ids(r.scene, r.classes,
                                          margin_m=float(r.config.eval.cull_margin_m))

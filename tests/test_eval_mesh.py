@@ -115,3 +115,15 @@ def test_real_frame_sees_its_own_depth_points_but_not_points_behind_them():
     eye = scene.c2w[0, :3, 3]
     ray = (pts - eye) / np.linalg.norm(pts - eye, axis=1, keepdims=True)
     assert not observed_mask(pts + 0.2 * ray, **kw).any()  # 20 cm behind the observed surface
+
+
+def test_mesh_mcov_is_standard_an_instance_spilling_onto_stuff_pays_for_it():
+    gt, sem, inst = labelled_sphere(3)
+    spill = inst.copy()
+    stuff = np.flatnonzero(inst == 0)
+    spill[stuff[: len(stuff) // 2]] = 1  # instance 1 also covers half of the stuff vertices
+    out = mesh_label_metrics(gt, sem, spill, gt, num_classes=2, thing_mask=THING)
+    n1, n_spill = (inst == 1).sum(), len(stuff) // 2
+    iou1 = n1 / (n1 + n_spill)  # the prediction's extra vertices on stuff count against it
+    assert (inst == 2).any()  # instance 2 stays exact: IoU 1
+    assert out["mesh_mcov"] == pytest.approx((iou1 + 1.0) / 2) and out["mesh_mcov"] < 1.0

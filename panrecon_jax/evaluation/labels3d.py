@@ -69,7 +69,7 @@ def observed_gt_in_run_ids(scene, registry, *, margin_m: float = 0.05) -> trimes
 
 def _scores(pred_sem, pred_inst, gt_sem, gt_inst, *, num_classes, thing, protocol):
     sem = miou_macc(confusion(pred_sem, gt_sem, num_classes))
-    cov = coverage(pred_inst, gt_inst, gt_valid=thing[gt_sem] & (gt_inst > 0))
+    cov = coverage(pred_inst, gt_inst)  # standard: over all vertices (docs/metrics.md)
     pq = panoptic_quality(pred_sem, pred_inst, gt_sem, gt_inst, thing_mask=thing,
                           protocol=protocol)
     return dict(miou=sem["miou"], macc=sem["macc"], mcov=cov["mcov"], mwcov=cov["mwcov"],
