@@ -46,7 +46,7 @@ def get_config() -> ml_collections.ConfigDict:
     p.masks = ml_collections.ConfigDict()
     p.masks.backend = "simulated"  # simulated | precomputed | onnx
     p.features = ml_collections.ConfigDict()
-    p.features.backend = "simulated"  # simulated | precomputed | onnx | none
+    p.features.backend = "simulated"  # simulated (pixel-only DINOv2 stand-in) | oracle (reads GT labels) | precomputed | onnx | none
     p.features.pca_dim = 64
     p.features.pca_samples = 200_000  # feature vectors sampled across frames to fit the PCA
     p.features.keep_raw = False  # keep per-frame raw features after the PCA (ours)

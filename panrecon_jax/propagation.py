@@ -29,7 +29,7 @@ from panrecon_jax.field import model
 from panrecon_jax.field.rays import Rays, image_rays
 from panrecon_jax.geometry.views import panoptic_from_probs
 from panrecon_jax.perception.features import fit_pca, sample_cells
-from panrecon_jax.perception.simulated_features import (DINO_PATCH, SimulatedFeatures,
+from panrecon_jax.perception.simulated_features import (DINO_PATCH, OracleFeatures,
                                                         simulated_feature_map)
 from panrecon_jax.train import loop
 from panrecon_jax.train.batcher import TrainData
@@ -58,7 +58,7 @@ def simulated_features(scene: Scene, config: ml_collections.ConfigDict, *,
     pixels of these frames (the perception stage's is 14: pass less to keep the grid of a
     larger frame when the frames are shrunk for a test).
     """
-    model_ = SimulatedFeatures(scene, config)
+    model_ = OracleFeatures(scene, config)
     seed = int(config.seed)
     raw = np.stack([simulated_feature_map(
         np.asarray(scene.semantic[i], np.int64), np.asarray(scene.instance[i], np.int64),

@@ -10,6 +10,10 @@ from hypothesis import strategies as st
 
 from panrecon_jax.perception.features import (PCA, area_pool, area_weights, feature_grid,
                                               fit_pca, sample_cells, sample_features)
+from panrecon_jax.perception.pixel_features import PixelFeatures
+from panrecon_jax.perception.simulated_features import OracleFeatures
+from panrecon_jax.perception.stage import FEATURE_BACKENDS, make_feature_model
+from perception_toy import toy_config, toy_scene
 
 
 def test_feature_grid_is_the_ceil_patch_grid():
@@ -84,3 +88,21 @@ def test_sample_cells_draws_without_replacement_across_frames():
     assert all(p.max(initial=0) < n for p, n in zip(picks, [10, 20, 30]))
     everything = sample_cells(np.array([3, 4]), 100, np.random.default_rng(0))
     assert [len(p) for p in everything] == [3, 4]
+
+
+def test_feature_backends_by_name():
+    """`simulated` is the pixel stand-in (default); the GT oracle only by its own name."""
+    config = toy_config()
+    scene = toy_scene(config, num_frames=2)
+    assert config.perception.features.backend == "simulated"
+    assert isinstance(make_feature_model(scene, config), PixelFeatures)
+    config.perception.features.backend = "oracle"
+    with pytest.warns(UserWarning, match="oracle"):
+        oracle = make_feature_model(scene, config)
+    assert isinstance(oracle, OracleFeatures)
+    assert oracle(None, 0, scene.names[0]).shape == (*feature_grid((120, 160)), 384)
+    config.perception.features.backend = "dino"
+    with pytest.raises(ValueError, match="features.backend must be one of") as err:
+        make_feature_model(scene, config)
+    assert all(repr(name) in str(err.value) for name in FEATURE_BACKENDS)
+    assert {"simulated", "oracle"} <= set(FEATURE_BACKENDS)

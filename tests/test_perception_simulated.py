@@ -9,7 +9,7 @@ from panrecon_jax.config import class_registry, load_config
 from panrecon_jax.perception.features import feature_grid
 from panrecon_jax.perception.label_prep import prepare_labels
 from panrecon_jax.perception.quality import frame_quality
-from panrecon_jax.perception.simulated_features import SimulatedFeatures, class_embeddings
+from panrecon_jax.perception.simulated_features import OracleFeatures, class_embeddings
 from panrecon_jax.perception.simulated_masks import (PRESETS, SimulatedMasks, resolve_params,
                                                      simulate_detections)
 from perception_toy import CONFIGS, toy_config, toy_scene
@@ -141,7 +141,7 @@ def test_simulated_backends_need_ground_truth():
     with pytest.raises(ValueError, match="needs ground-truth labels"):
         SimulatedMasks(scene, config)
     with pytest.raises(ValueError, match="needs ground-truth labels"):
-        SimulatedFeatures(scene, config)
+        OracleFeatures(scene, config)
 
 
 def test_look_alike_classes_embed_closer():
@@ -156,7 +156,7 @@ def test_look_alike_classes_embed_closer():
 def test_features_propagate_labels_to_unknown_pixels(room):
     """Nearest-class-centroid on the features labels unknown cells well, but not perfectly."""
     config, scene = room
-    masks, feats = SimulatedMasks(scene, config), SimulatedFeatures(scene, config)
+    masks, feats = SimulatedMasks(scene, config), OracleFeatures(scene, config)
     x, pred, truth = [], [], []
     for i in range(0, scene.num_frames, 2):
         f = feats(None, i, scene.names[i])
@@ -181,7 +181,7 @@ def test_features_propagate_labels_to_unknown_pixels(room):
 def test_feature_instance_offsets_repeat_across_frames():
     config = toy_config({"perception.simulated.feature_noise": 0.0})
     scene = toy_scene(config)
-    feats = SimulatedFeatures(scene, config)
+    feats = OracleFeatures(scene, config)
     a, b = feats(None, 0, "a"), feats(None, 0, "a")
     np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(feats.offsets(np.array([3, 5]))[0], feats.offsets(np.array([3]))[0])

@@ -10,7 +10,7 @@ import pytest
 from panrecon_jax.perception import stage
 from panrecon_jax.perception.features import PCA
 from panrecon_jax.perception.precomputed import (read_frame_labels, write_frame_labels)
-from panrecon_jax.perception.simulated_features import SimulatedFeatures
+from panrecon_jax.perception.pixel_features import PixelFeatures
 from panrecon_jax.perception.stage import load_pca, load_perception, run_perception
 from panrecon_jax.workdir import read_image, write_png
 from perception_toy import toy_config, toy_scene
@@ -50,8 +50,8 @@ def test_stored_pca_basis_reproduces_the_features(done_run):
     _, feats = load_perception(work)
     np.testing.assert_allclose(pca.transform(raw), feats[2].astype(np.float32), atol=2e-2,
                                rtol=1e-2)
-    # the raw features are those of the simulated backend (stored as float16)
-    fresh = SimulatedFeatures(scene, config)(None, 2, "frame002")
+    # the raw features are those of the default (pixel-only simulated) backend, as float16
+    fresh = PixelFeatures.from_config(config)(np.asarray(scene.rgb[2]), 2, "frame002")
     np.testing.assert_allclose(raw, fresh, atol=1e-2)
 
 

@@ -1,9 +1,11 @@
-"""The `simulated` DINOv2: 384-d patch features made from ground truth, meaningful by design.
+"""The `oracle` DINOv2: 384-d patch features made from GROUND-TRUTH labels (not a benchmark).
 
-Real DINOv2 (ViT-S/14) gives a 384-d token per 14 x 14 patch in which pixels of one class
-look alike and similar classes lie close. Without weights we build that from the scene's
-ground-truth labels, so that label propagation (unknown pixels of a class resembling labelled
-ones) can be measured, but is not trivial:
+An oracle, never a default: it reads the scene's ground-truth class and instance ids, so
+anything that propagates labels through these features can read ground truth back where the
+masks missed it. Use it only to isolate a downstream component from feature quality
+(`features.backend=oracle`); the default `simulated` backend is the pixel-only stand-in in
+`pixel_features`. Real DINOv2 (ViT-S/14) gives a 384-d token per 14 x 14 patch in which
+pixels of one class look alike and similar classes lie close; this builds that from labels:
 
     f(x) = e[class(x)] + instance_scale * o[instance(x)]
            + noise * (smooth class-mixing field @ e / sqrt(C+1) + 0.5 * smooth isotropic field)
@@ -19,6 +21,8 @@ ones) can be measured, but is not trivial:
 """
 
 from __future__ import annotations
+
+import warnings
 
 import ml_collections
 import numpy as np
@@ -108,14 +112,17 @@ def simulated_feature_map(sem: np.ndarray, inst: np.ndarray, emb: np.ndarray, of
     return feat.astype(np.float32)
 
 
-class SimulatedFeatures:
-    """Feature model over a synthetic scene's ground truth (see module docstring)."""
+class OracleFeatures:
+    """An oracle feature model: reads the scene's ground-truth labels (see module docstring)."""
 
     def __init__(self, scene: Scene, config: ml_collections.ConfigDict):
         if not scene.has_labels:
-            raise ValueError(f"perception.features.backend='simulated' needs ground-truth "
-                             f"labels, but scene {scene.name!r} has none; use 'precomputed', "
-                             "'onnx' or 'none'")
+            raise ValueError(f"perception.features.backend='oracle' needs ground-truth "
+                             f"labels, but scene {scene.name!r} has none; use 'simulated' "
+                             "(from pixels), 'precomputed', 'onnx' or 'none'")
+        warnings.warn(f"perception.features.backend='oracle': scene {scene.name!r} features "
+                      "are made from ground-truth labels (an oracle, not a benchmark)",
+                      stacklevel=2)
         sim = config.perception.simulated
         self.scene = scene
         self.seed = int(config.seed)

@@ -45,7 +45,7 @@ from panrecon_jax.workdir import (atomic_path, load_npz, read_json, save_npz, wr
                                   write_png)
 
 MASK_BACKENDS = ("simulated", "precomputed", "onnx")
-FEATURE_BACKENDS = ("simulated", "precomputed", "onnx", "none")
+FEATURE_BACKENDS = ("simulated", "oracle", "precomputed", "onnx", "none")
 
 
 def prompt_registry(config: ml_collections.ConfigDict) -> ClassRegistry:
@@ -75,9 +75,12 @@ def make_feature_model(scene: Scene, config: ml_collections.ConfigDict) -> Featu
     backend = config.perception.features.backend
     if backend == "none":
         return None
-    if backend == "simulated":
-        from panrecon_jax.perception.simulated_features import SimulatedFeatures
-        return SimulatedFeatures(scene, config)
+    if backend == "simulated":  # from the RGB image alone
+        from panrecon_jax.perception.pixel_features import PixelFeatures
+        return PixelFeatures.from_config(config)
+    if backend == "oracle":  # reads ground-truth labels: never a benchmark
+        from panrecon_jax.perception.simulated_features import OracleFeatures
+        return OracleFeatures(scene, config)
     if backend == "precomputed":
         return PrecomputedFeatures(config.perception.precomputed.path)
     if backend == "onnx":
