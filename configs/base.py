@@ -20,13 +20,17 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- data ----------------
     c.data = d = ml_collections.ConfigDict()
-    d.source = "synthetic_room"  # synthetic_room | synthetic_street | scannet | kitti360 | sevenscenes | replica
+    d.source = "synthetic_room"  # synthetic_room | synthetic_street | scannet | kitti360 | sevenscenes | replica | replica_nice | tum | nerfstudio
     d.path = ""  # dataset folder for real sources
     d.scene = ""  # e.g. scene0087_02 for ScanNet, 2013_05_28_drive_0000_sync for KITTI-360
     d.frame_stride = 1
     d.max_frames = 0  # 0 = all frames
     d.depth_scale = 1000.0  # raw depth units per metre for PNG depth (ScanNet, 7-Scenes)
     d.depth_max = 0.0  # metres; depth beyond is dropped (0 = keep all)
+    # (fx, fy, cx, cy) pixels at the loaded (depth) resolution, replacing the loader's own K;
+    # () = the dataset's file or published default (ours)
+    d.intrinsics = ()
+    d.max_time_diff_s = 0.02  # TUM RGB-D: rgb / depth / pose timestamps associated within this
     d.test_every = 8  # every k-th frame is held out for evaluation (0 = none)
     d.classes = ROOM_CLASSES  # the prompt list / class registry, in id order 1..C
     # Replica label ids -> names (index = raw id, 0 = void), mapped onto d.classes by name (ours)
@@ -38,8 +42,44 @@ def get_config() -> ml_collections.ConfigDict:
     s.width = 320
     s.fov_deg = 70.0
     s.street_length_m = 100.0
-    s.street_depth = "dense"  # dense | lidar (sparse, like projected Velodyne)
+    s.street_depth = "lidar"  # lidar (sparse, like projected Velodyne) | dense
     s.mesh_subdivisions = 2
+    # Simulated sensor (panrecon_jax/data/sensor.py): realistic | clean. realistic: the method
+    # gets noisy depth / RGB and drifted poses; exact ones go to Scene.gt_depth / gt_c2w
+    # (evaluation only). Values are ours unless a source is named.
+    s.sensor = "realistic"
+    # depth camera (room, dense street): axial noise sigma_z = a + b (z - z0)^2 m (Kinect,
+    # Nguyen et al. 2012), disparity steps of q px at the sensor's native f and baseline
+    # (Kinect v1: 1/8 px, 580 px, 7.5 cm): z step = q z^2 / (f B)
+    s.depth_sigma_a_m = 0.0012
+    s.depth_sigma_b_per_m2 = 0.0019
+    s.depth_sigma_z0_m = 0.4
+    s.depth_disparity_step_px = 0.125  # 0 = no quantisation
+    s.depth_focal_px = 580.0
+    s.depth_baseline_m = 0.075
+    s.depth_min_m = 0.3  # depth camera range (m); nothing outside it (the street: no limit)
+    s.depth_max_m = 8.0
+    s.grazing_deg = 78.0  # ray-normal angle with 50% dropout ...
+    s.grazing_soft_deg = 2.0  # ... over a logistic of this width (deg)
+    s.edge_rel = 0.05  # a 3x3 depth range above this share of depth is an edge: dropped
+    s.dark_level = 0.12  # luminance (0-1) below which returns get lost, linearly to black ...
+    s.dark_drop = 0.8  # ... where the loss probability reaches this
+    s.hole_scale_px = 6.0  # correlation length of those holes (px)
+    s.lidar_sigma_m = 0.02  # LiDAR range noise std (street), HDL-64E class
+    # colour camera: shot noise of a full well, read noise (electrons); a smooth AR(1)
+    # per-frame exposure and white balance (log-gain std, lag-1 correlation; clipped at
+    # +-15%); motion blur over this share of the image motion to the next frame
+    s.rgb_full_well_e = 2000.0
+    s.rgb_read_noise_e = 6.0
+    s.exposure_sigma = 0.07
+    s.white_balance_sigma = 0.03
+    s.exposure_rho = 0.7
+    s.motion_blur = 0.1
+    s.motion_blur_max_px = 4.0
+    # SLAM-like pose drift: RMS at the last frame (frame 0 exact), smoothness of its walk
+    s.drift_trans_m = 0.02
+    s.drift_rot_deg = 0.3
+    s.drift_smooth = 0.9
 
     # ---------------- perception ----------------
     c.perception = p = ml_collections.ConfigDict()
@@ -60,6 +100,11 @@ def get_config() -> ml_collections.ConfigDict:
                  "confusion", "boundary_px", "jagged", "over_seg", "under_seg", "false_pos",
                  "score_noise"):
         p.simulated[knob] = -1.0
+    for knob in ("miss_far", "miss_occluded", "bleed"):  # distance, occlusion, mask bleeding
+        p.simulated[knob] = -1.0
+    # share of each failure mode that is per object (drawn once per GT object, 1 = the same
+    # error in every view, 0 = independent per frame) (ours)
+    p.simulated.persistence = 0.5
     p.simulated.feature_noise = 0.6  # simulated DINOv2 noise amplitude (ours)
     p.simulated.feature_instance = 0.3  # instance offset length vs unit class embedding (ours)
     p.simulated.feature_similarity = 0.5  # cosine of look-alike class embeddings (ours)
@@ -147,6 +192,7 @@ def get_config() -> ml_collections.ConfigDict:
     t.log_every = 50
     t.ckpt_every = 500
     t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)
+    t.devices = 1  # data-parallel devices: 1 = one, 0 = all local, n = the first n (rays sharded; train/parallel.py)
 
     # ---------------- geometry ----------------
     c.geometry = g = ml_collections.ConfigDict()
@@ -197,6 +243,11 @@ def get_config() -> ml_collections.ConfigDict:
     # thing pixels / vertices take their best instance and its class from the association's
     # vote, so an instance is one panoptic segment (ours; False: independent argmaxes)
     x.consistent_panoptic = True
+    x.viewer = True  # export/viewer.html: self-contained three.js page (export/viewer.py)
+    x.viewer_max_faces = 150_000  # the page's mesh is decimated above this (about 4 MB of HTML)
+    x.scannet = True  # export/scannet/: ScanNet benchmark label files (export/scannet.py)
+    x.scannet_mesh = ""  # PLY whose vertices get the labels (nearest vertex); "" = our own mesh
+    x.scannet_scene = ""  # file name stem of the ScanNet files; "" = config.data.scene or config.name
 
     # ---------------- pipeline ----------------
     c.pipeline = pl = ml_collections.ConfigDict()

@@ -23,6 +23,7 @@ from tqdm import tqdm
 from panrecon_jax import workdir as wd
 from panrecon_jax.config import class_registry
 from panrecon_jax.field.model import add_label_branches, has_labels, init_field
+from panrecon_jax.train import parallel
 from panrecon_jax.train.batcher import TrainData
 from panrecon_jax.train.state import TrainState, init_state
 from panrecon_jax.train.step import make_train_step, optimizer_for, total_steps
@@ -166,6 +167,9 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     resumed = load_checkpoint(workdir_stage, state)
     if resumed is not None:
         state = jax.tree.map(jnp.asarray, resumed)
+    # several devices: state and frames on all of them, the step splits the rays
+    state, device_data = parallel.replicate((state, device_data),
+                                            parallel.ray_mesh(parallel.num_devices(config)))
     start = int(state.step)
     if start >= end:
         return state.params

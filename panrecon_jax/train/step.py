@@ -28,6 +28,7 @@ from panrecon_jax.field import losses
 from panrecon_jax.field.model import FieldSpec, render_rays, sdf_and_grad
 from panrecon_jax.field.rays import metres_per_t
 from panrecon_jax.field.render import inv_s
+from panrecon_jax.train import parallel
 from panrecon_jax.train.batcher import DeviceData, sample_batch
 from panrecon_jax.train.state import TrainState, make_optimizer
 
@@ -57,6 +58,7 @@ class StepSpec:
     weights: tuple[tuple[str, float], ...]
     train_json: str  # the whole train group, so the optimiser matches the config exactly
     total_steps: int
+    devices: int = 1  # config.train.devices resolved: > 1 shards the rays (train/parallel.py)
 
     @classmethod
     def from_config(cls, config, stage: int) -> "StepSpec":
@@ -71,7 +73,8 @@ class StepSpec:
                    sdf_tau_m=float(config.field.sdf_tau_m), sdf_beta=float(config.field.sdf_beta),
                    weights=tuple(sorted((k, float(v)) for k, v in t.weights.items())),
                    train_json=json.dumps(t.to_dict(), sort_keys=True, default=str),
-                   total_steps=total_steps(config, stage))
+                   total_steps=total_steps(config, stage),
+                   devices=parallel.num_devices(config))
 
 
 def instance_targets(semantic: jax.Array, instance: jax.Array,
@@ -90,6 +93,7 @@ def instance_targets(semantic: jax.Array, instance: jax.Array,
 def _loss_terms(params: dict, data: DeviceData, key: jax.Array, spec: StepSpec) -> dict:
     k_batch, k_render, k_eik = jax.random.split(key, 3)
     rays, tgt = sample_batch(data, k_batch, spec.batch_rays)
+    rays, tgt = parallel.shard_rays((rays, tgt), parallel.ray_mesh(spec.devices))
     labels = spec.stage == 2
     out = render_rays(params, rays, k_render, spec.field, labels=labels, train=True)
     ones = jnp.ones_like(rays.depth)

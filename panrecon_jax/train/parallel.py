@@ -1,0 +1,68 @@
+"""Data-parallel training over local devices: rays sharded, parameters and frames replicated.
+
+`config.train.devices` picks the devices (1 = one device, the default; 0 = all of
+`jax.devices()`; n = the first n). With more than one, the train state and the training
+frames are replicated over a one-axis `Mesh` ("rays"), and inside the jitted step the
+sampled batch of rays is constrained to be split along that axis, so every device renders
+and differentiates its share of the rays and XLA all-reduces the gradients. The program is
+the single-device one (same key, same rays), so the losses agree with one device up to
+float reduction order. Multi-host runs (`jax.distributed.initialize`) see every process's
+devices in `jax.devices()`; the recipe is in the README ("Several devices and hosts").
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "rays"
+
+
+def num_devices(config) -> int:
+    """How many devices config.train.devices asks for (checked against what exists)."""
+    want = int(config.train.devices)
+    have = len(jax.devices())
+    if want < 0:
+        raise ValueError(f"config.train.devices must be >= 0 (0 = all), got {want}")
+    n = have if want == 0 else want
+    if n > have:
+        raise ValueError(f"config.train.devices={want} but only {have} devices exist "
+                         f"({jax.devices()[0].platform}); on CPU, set XLA_FLAGS="
+                         "--xla_force_host_platform_device_count=N before starting Python")
+    batch = int(config.train.batch_rays)
+    if batch % n:
+        raise ValueError(f"config.train.batch_rays={batch} must be a multiple of the "
+                         f"{n} devices of config.train.devices")
+    return n
+
+
+@functools.lru_cache(maxsize=8)
+def ray_mesh(n: int) -> Mesh | None:
+    """A one-axis mesh over the first n devices, or None for a single device."""
+    if n <= 1:
+        return None
+    return Mesh(np.asarray(jax.devices()[:n]), (AXIS,))
+
+
+def replicate(tree, mesh: Mesh | None):
+    """Place every leaf of tree on all devices of mesh (unchanged for a single device)."""
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def shard_rays(tree, mesh: Mesh | None):
+    """Constrain (inside jit) every leaf with a leading ray axis [R, ...] to split along it.
+
+    Scalars (e.g. Rays.scale) stay replicated.
+    """
+    if mesh is None:
+        return tree
+
+    def spec(x):
+        return NamedSharding(mesh, PartitionSpec(AXIS) if np.ndim(x) else PartitionSpec())
+
+    return jax.lax.with_sharding_constraint(tree, jax.tree.map(spec, tree))
