@@ -178,7 +178,8 @@ def run_export(r) -> None:
         r.dir, r.classes, r.config.export,
         mesh={"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
               "semantic": lab["semantic"], "instance": lab["instance"], "rgb": lab["rgb"]},
-        render_fn=render_fn, views=views, up=up_from_cameras(r.scene.c2w))
+        render_fn=render_fn, views=views, up=up_from_cameras(r.scene.c2w),
+        scene=str(r.config.data.scene) or str(r.config.name))
     r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
 
 

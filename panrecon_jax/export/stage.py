@@ -5,6 +5,8 @@
     panoptic.glb              panoptic colours, upright for browser viewers (config.export.glb)
     pointcloud.ply            labelled points with colours (the mesh vertices by default)
     classes.json              the label legend
+    viewer.html               self-contained browser viewer (viewer.py; config.export.viewer)
+    scannet/                  ScanNet benchmark label files (scannet.py; config.export.scannet)
     renders/<view>_*.png      test views and path_000 ... along a smooth novel-view path
     done.json                 written last: the stage is complete
 """
@@ -20,7 +22,7 @@ import ml_collections
 import numpy as np
 
 from panrecon_jax.data.classes import ClassRegistry
-from panrecon_jax.export import meshes, palettes, renders
+from panrecon_jax.export import meshes, palettes, renders, scannet, viewer
 from panrecon_jax.workdir import write_json
 
 
@@ -37,7 +39,7 @@ def write_exports(workdir: str | os.PathLike, classes: ClassRegistry,
                   points: Mapping[str, np.ndarray] | None = None,
                   render_fn: renders.RenderFn | None = None,
                   views: Mapping[str, np.ndarray] | None = None,
-                  up: np.ndarray | None = None) -> dict:
+                  up: np.ndarray | None = None, scene: str = "") -> dict:
     """Write <workdir>/export/; return {'files': [...], 'seconds': {step: s}} (also done.json).
 
     mesh: 'vertices' float [V, 3] m world, 'faces' int [F, 3], 'semantic', 'instance' int [V],
@@ -49,7 +51,9 @@ def write_exports(workdir: str | os.PathLike, classes: ClassRegistry,
       also key the novel-view path of config.export.path_frames views (rendered at
       config.export.path_scale of the test-view size); optional
       'depth_range' (near, far) m for every depth colour map;
-    up: world up [3] for the GLB (default none: the world frame as is).
+    up: world up [3] for the GLB and the viewer (default none: the world frame as is);
+    scene: the ScanNet files' name stem (config.export.scannet_scene wins; default the
+      workdir's folder name).
     """
     out = Path(workdir) / "export"
     seconds, files = {}, []
@@ -78,6 +82,16 @@ def write_exports(workdir: str | os.PathLike, classes: ClassRegistry,
         out / "pointcloud.ply", points["points"], points["colors"], points["semantic"],
         points["instance"], classes)))
     files.append(meshes.write_classes_json(out / "classes.json", classes))
+    name = str(export_cfg.scannet_scene) or scene or Path(workdir).resolve().name
+    if export_cfg.viewer:
+        files.append(step("viewer", lambda: viewer.write_viewer(
+            out / "viewer.html", v, f, sem, ins, classes, rgb=rgb, up=up,
+            max_faces=int(export_cfg.viewer_max_faces), title=name)))
+    if export_cfg.scannet:
+        files += step("scannet", lambda: scannet.write_scannet(
+            out / "scannet", name, v, sem, ins, classes,
+            confidence=scannet.association_confidence(workdir, int(ins.max(initial=0)) + 1),
+            target_mesh=str(export_cfg.scannet_mesh)))
     if render_fn is not None and views is not None:
         files += step("renders", lambda: _render_views(out / "renders", render_fn, views,
                                                        classes, export_cfg))
