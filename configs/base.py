@@ -248,11 +248,6 @@ def get_config() -> ml_collections.ConfigDict:
     x.scannet = True  # export/scannet/: ScanNet benchmark label files (export/scannet.py)
     x.scannet_mesh = ""  # PLY whose vertices get the labels (nearest vertex); "" = our own mesh
     x.scannet_scene = ""  # file name stem of the ScanNet files; "" = config.data.scene or config.name
-    x.viewer = True  # export/viewer.html: self-contained three.js page (export/viewer.py)
-    x.viewer_max_faces = 150_000  # the page's mesh is decimated above this (about 4 MB of HTML)
-    x.scannet = True  # export/scannet/: ScanNet benchmark label files (export/scannet.py)
-    x.scannet_mesh = ""  # PLY whose vertices get the labels (nearest vertex); "" = our own mesh
-    x.scannet_scene = ""  # file name stem of the ScanNet files; "" = config.data.scene or config.name
 
     # ---------------- pipeline ----------------
     c.pipeline = pl = ml_collections.ConfigDict()
