@@ -2,6 +2,8 @@
 
 Run:  python experiments/reconstruct.py --config configs/sevenscenes.py --config.pipeline.stop_after=stage1
 No labels exist for this data: use it for geometry and speed (stage 1).
+A 3DMatch / 7-Scenes scene folder of seq-XX/ sub-folders loads all its sequences (frames named
+seq-XX_frame-XXXXXX); a single seq-XX/ folder finds camera-intrinsics.txt one level up.
 """
 
 import pathlib

@@ -83,6 +83,18 @@ def frame_indices(n: int, *, stride: int = 1, max_frames: int = 0) -> np.ndarray
     return idx[:max_frames] if max_frames else idx
 
 
+def intrinsics_matrix(fx_fy_cx_cy: Sequence[float], *, what: str) -> np.ndarray:
+    """K [3, 3] from (fx, fy, cx, cy) in pixels; `what` names the source in errors."""
+    try:
+        fx, fy, cx, cy = (float(v) for v in fx_fy_cx_cy)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: expected 4 numbers (fx, fy, cx, cy) in pixels, got "
+                         f"{fx_fy_cx_cy!r}") from None
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise ValueError(f"{what}: fx, fy must be > 0 and all finite, got {(fx, fy, cx, cy)}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
     """K [3, 3] of an image resized from src_hw to dst_hw (pixel-centre convention, as cv2)."""
     sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]

@@ -10,6 +10,16 @@ Intrinsics follow from the renders' 90 degree horizontal field of view:
 fx = fy = W / (2 tan 45 deg), cx = (W - 1) / 2, cy = (H - 1) / 2.
 The semantic_class ids index a list of class names (`label_names`, id 0 = void) which is
 mapped onto our classes by name; with no names, `raw_labels` keeps the ids as our ids.
+
+Replica as NICE-SLAM publishes it (`load_replica_nice`; `load_replica` switches to it when
+the folder has traj.txt and results/ but no traj_w_c.txt):
+  traj.txt                              one 4x4 camera-to-world per line (16 numbers), OpenCV
+                                        camera axes (NICE-SLAM flips y, z itself on load)
+  results/frame{i:06d}.jpg, results/depth{i:06d}.png   RGB and uint16 depth
+  cam_params.json                       {"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}
+                                        in the sequence folder or one above (NICE-SLAM ships
+                                        it in Replica/); scale = depth units per metre (6553.5)
+Frames are named by the colour file's stem (frame000000).
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ import numpy as np
 from panrecon_jax.data import readers
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import LazyFrames, Scene
+from panrecon_jax.workdir import read_json
 
 HFOV_DEG = 90.0
 
@@ -47,11 +58,16 @@ def _label_table(classes: ClassRegistry, label_names: Sequence[str], raw_labels:
 def load_replica(path: str | Path, scene: str = "", *, classes: ClassRegistry | None = None,
                  label_names: Sequence[str] = (), raw_labels: bool = False,
                  frame_stride: int = 1, max_frames: int = 0, depth_scale: float = 1000.0,
-                 depth_max: float = 0.0) -> Scene:
+                 depth_max: float = 0.0, intrinsics: Sequence[float] = ()) -> Scene:
     """Semantic-NeRF Replica sequence `path/scene` (or `path` if scene is '') as a lazy Scene."""
     folder = Path(path) / scene if scene else Path(path)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: Replica sequence folder not found")
+    if (not (folder / "traj_w_c.txt").is_file() and (folder / "traj.txt").is_file()
+            and (folder / "results").is_dir()):
+        return load_replica_nice(folder, classes=classes, frame_stride=frame_stride,
+                                 max_frames=max_frames, depth_max=depth_max,
+                                 intrinsics=intrinsics)
     poses = readers.read_rows(folder / "traj_w_c.txt", 16,
                               what="trajectory (one 4x4 camera-to-world per line)")
     rgb_files = readers.numbered_files(folder / "rgb", r"rgb_(\d+)\.png")
@@ -82,7 +98,63 @@ def load_replica(path: str | Path, scene: str = "", *, classes: ClassRegistry | 
                                         f"selected frames: {lacking[:10]}")
             semantic, instance = readers.label_stacks(sem_paths, inst_paths, table,
                                                       classes.thing_mask(), hw)
-    return Scene(rgb=rgb, depth=depth, K=replica_intrinsics(*hw),
+    K = (readers.intrinsics_matrix(intrinsics, what="config.data.intrinsics")
+         if len(intrinsics) else replica_intrinsics(*hw))
+    return Scene(rgb=rgb, depth=depth, K=K,
                  c2w=poses[ids].reshape(-1, 4, 4), names=[str(i) for i in ids], classes=classes,
                  semantic=semantic, instance=instance, name=scene or folder.name,
                  outdoor=False, source=str(folder))
+
+
+def _nice_camera(folder: Path) -> tuple[Path, dict]:
+    """(path, {"w", "h", "fx", "fy", "cx", "cy", "scale"}) of NICE-SLAM's cam_params.json."""
+    for d in (folder, folder.parent):
+        path = d / "cam_params.json"
+        if path.is_file():
+            cam = read_json(path)
+            cam = cam.get("camera") if isinstance(cam, dict) else None
+            keys = ("w", "h", "fx", "fy", "cx", "cy", "scale")
+            if not isinstance(cam, dict) or not set(keys) <= set(cam):
+                raise ValueError(f"{path}: expected {{\"camera\": {{{', '.join(keys)}}}}}")
+            return path, cam
+    raise FileNotFoundError(f"{folder}: cam_params.json not found here or one level up "
+                            f"(NICE-SLAM's Replica download has it in Replica/)")
+
+
+def load_replica_nice(folder: str | Path, *, classes: ClassRegistry | None = None,
+                      frame_stride: int = 1, max_frames: int = 0, depth_max: float = 0.0,
+                      intrinsics: Sequence[float] = ()) -> Scene:
+    """A NICE-SLAM Replica sequence folder (layout in the module docstring) as a lazy Scene."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: Replica (NICE-SLAM) sequence folder not found")
+    cam_path, cam = _nice_camera(folder)
+    poses = readers.read_rows(folder / "traj.txt", 16,
+                              what="trajectory (one 4x4 camera-to-world per line)")
+    rgb_files = readers.numbered_files(folder / "results", r"frame(\d+)\.(?:jpg|png)")
+    depth_files = readers.numbered_files(folder / "results", r"depth(\d+)\.png")
+    expected = list(range(len(poses)))
+    for kind, got in (("frame", rgb_files), ("depth", depth_files)):
+        if list(got) != expected:
+            raise ValueError(f"{folder}: traj.txt has {len(poses)} poses, so results/ must hold "
+                             f"{kind}000000 .. {kind}{len(poses) - 1:06d}; found {len(got)} "
+                             f"files (first ids {list(got)[:5]})")
+    ids = np.arange(len(poses))[readers.frame_indices(len(poses), stride=frame_stride,
+                                                      max_frames=max_frames)]
+    hw = readers.image_hw(depth_files[ids[0]])
+    scale = float(cam["scale"])
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f"{cam_path}: camera.scale must be > 0 (depth units per metre), "
+                         f"got {scale}")
+    if len(intrinsics):
+        K = readers.intrinsics_matrix(intrinsics, what="config.data.intrinsics")
+    else:
+        K = readers.intrinsics_matrix([cam[k] for k in ("fx", "fy", "cx", "cy")],
+                                      what=str(cam_path))
+        K = readers.scale_intrinsics(K, (int(cam["h"]), int(cam["w"])), hw)
+    rgb = LazyFrames([rgb_files[i] for i in ids], readers.ColorReader(*hw), (*hw, 3), np.uint8)
+    depth = LazyFrames([depth_files[i] for i in ids],
+                       readers.DepthPNGReader(scale, depth_max), hw, np.float32)
+    return Scene(rgb=rgb, depth=depth, K=K, c2w=poses[ids].reshape(-1, 4, 4),
+                 names=[rgb_files[i].stem for i in ids], classes=classes,
+                 name=folder.name, outdoor=False, source=str(folder))

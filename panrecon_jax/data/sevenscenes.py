@@ -1,7 +1,10 @@
 """7-Scenes / 3DMatch layout: loader and writer (so a synthetic scene round-trips through disk).
 
-Layout of a scene folder:
-  camera-intrinsics.txt        3x3 K of the depth camera (one for all frames)
+Layout of a scene folder (flat, as `save_sevenscenes` writes it), or of each `seq-XX/`
+sub-folder of a scene as 3DMatch / 7-Scenes publish it (frames named `seq-XX_frame-XXXXXX`):
+  camera-intrinsics.txt        3x3 K of the depth camera (one for all frames); looked for in
+                               the sequence folder, then the scene folder; 7-Scenes ships none,
+                               so its published Kinect K (585, 585, 320, 240) is used, warned
   frame-XXXXXX.color.jpg|png   RGB (resized to the depth resolution on load; K is the depth K)
   frame-XXXXXX.depth.png       uint16 depth, `depth_scale` units per metre (mm); 0 and 65535 = none
   frame-XXXXXX.pose.txt        4x4 camera-to-world, OpenCV axes, metres
@@ -16,6 +19,7 @@ from __future__ import annotations
 import re
 import warnings
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -27,6 +31,9 @@ from panrecon_jax.data.scene import LazyFrames, Scene
 from panrecon_jax.workdir import read_json, write_bytes, write_json, write_png
 
 INVALID_DEPTH = 65535  # 7-Scenes marks missing Kinect depth with 65535 as well as 0
+# 7-Scenes ships no intrinsics file; these are its published Kinect depth intrinsics.
+KINECT_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+SEQUENCE = re.compile(r"seq-\d+")
 
 
 def _frame_name(i: int) -> str:
@@ -65,49 +72,94 @@ def _read_label_mesh(path: Path, table: np.ndarray, thing: np.ndarray):
     return mesh
 
 
+def _frame_folders(folder: Path) -> list[tuple[Path, str]]:
+    """(folder of frame files, name prefix): the folder itself, or each of its seq-XX/."""
+    if any(folder.glob("frame-*.depth.png")):
+        return [(folder, "")]
+    seqs = sorted(p for p in folder.iterdir() if p.is_dir() and SEQUENCE.fullmatch(p.name))
+    if not seqs:
+        raise FileNotFoundError(f"{folder}: no frame-XXXXXX.depth.png files and no seq-XX/ "
+                                f"sub-folders holding them")
+    return [(s, f"{s.name}_") for s in seqs]
+
+
+def _find_up(folder: Path, frames: Path, file: str) -> Path | None:
+    """`file` in the frames folder, the folder pointed at, or (for a sequence) one level up."""
+    up = (frames.parent,) if SEQUENCE.fullmatch(frames.name) else ()
+    for d in dict.fromkeys((frames, folder, *up)):
+        if (d / file).is_file():
+            return d / file
+    return None
+
+
+def _intrinsics(folder: Path, frames: Path, warned: list[Path]) -> np.ndarray:
+    """K [3, 3] from camera-intrinsics.txt (3DMatch), else the 7-Scenes Kinect default."""
+    path = _find_up(folder, frames, "camera-intrinsics.txt")
+    if path is not None:
+        return readers.read_matrix(path, (3, 3), what="intrinsics (3x3)")
+    if not warned:
+        warnings.warn(f"{frames}: no camera-intrinsics.txt here or one level up; using the "
+                      f"published 7-Scenes Kinect intrinsics fx = fy = 585, cx = 320, cy = 240 "
+                      f"(set data.intrinsics = (fx, fy, cx, cy) if your camera differs)",
+                      stacklevel=3)
+    warned.append(frames)
+    return KINECT_K.copy()
+
+
 def load_sevenscenes(folder: str | Path, *, classes: ClassRegistry | None = None,
                      frame_stride: int = 1, max_frames: int = 0, depth_scale: float = 1000.0,
-                     depth_max: float = 0.0, name: str | None = None) -> Scene:
-    """A 7-Scenes folder as a lazy Scene; labels (if any) mapped onto `classes` by class name.
+                     depth_max: float = 0.0, intrinsics: Sequence[float] = (),
+                     name: str | None = None) -> Scene:
+    """A 7-Scenes / 3DMatch scene or sequence folder as a lazy Scene (see module docstring).
 
-    Without `classes` the folder's classes.json is the scene's registry. Labels without a
-    classes.json are skipped with a warning (their ids would mean nothing).
+    A folder of seq-XX/ sub-folders loads every sequence, frames named `seq-XX_frame-XXXXXX`.
+    `intrinsics` = (fx, fy, cx, cy) replaces camera-intrinsics.txt. Labels are mapped onto
+    `classes` by class name; without `classes` the folder's classes.json is the registry.
+    Labels without a classes.json are skipped with a warning (their ids would mean nothing).
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: 7-Scenes folder not found")
-    K = readers.read_matrix(folder / "camera-intrinsics.txt", (3, 3), what="intrinsics (3x3)")
-    depth_files = readers.numbered_files(folder, r"frame-(\d+)\.depth\.png")
-    if not depth_files:
-        raise FileNotFoundError(f"{folder}: no frame-XXXXXX.depth.png files")
-    ids = np.array(list(depth_files))
-    ids = ids[readers.frame_indices(len(ids), stride=frame_stride, max_frames=max_frames)]
-    names = [_frame_name(i) for i in ids]
-    color = [_color_path(folder, i) for i in ids]
+    given_K = (readers.intrinsics_matrix(intrinsics, what="config.data.intrinsics")
+               if len(intrinsics) else None)
+    entries, seq_K, warned = [], {}, []  # entries: (frames folder, frame number, name)
+    for frames, prefix in _frame_folders(folder):
+        depth_files = readers.numbered_files(frames, r"frame-(\d+)\.depth\.png")
+        if not depth_files:
+            raise FileNotFoundError(f"{frames}: no frame-XXXXXX.depth.png files")
+        seq_K[frames] = given_K if given_K is not None else _intrinsics(folder, frames, warned)
+        entries += [(frames, i, prefix + _frame_name(i)) for i in depth_files]
+    entries = [entries[k] for k in readers.frame_indices(len(entries), stride=frame_stride,
+                                                         max_frames=max_frames)]
+    names = [n for _, _, n in entries]
+    stems = [frames / _frame_name(i) for frames, i, _ in entries]
+    color = [_color_path(frames, i) for frames, i, _ in entries]
     if any(c is None for c in color):
         raise FileNotFoundError(f"{folder}: " + _missing(
             "frame-XXXXXX.color.jpg/.png", [n for n, c in zip(names, color) if c is None]))
-    c2w = np.stack([readers.read_matrix(folder / f"{n}.pose.txt", (4, 4), what="pose (4x4)")
-                    for n in names])
-    hw = readers.image_hw(depth_files[ids[0]])
+    c2w = np.stack([readers.read_matrix(f"{s}.pose.txt", (4, 4), what="pose (4x4)")
+                    for s in stems])
+    K = np.stack([seq_K[frames] for frames, _, _ in entries])
+    hw = readers.image_hw(Path(f"{stems[0]}.depth.png"))
     rgb = LazyFrames(color, readers.ColorReader(*hw), (*hw, 3), np.uint8)
-    depth = LazyFrames([depth_files[i] for i in ids],
+    depth = LazyFrames([f"{s}.depth.png" for s in stems],
                        readers.DepthPNGReader(depth_scale, depth_max, INVALID_DEPTH), hw,
                        np.float32)
 
     semantic = instance = gt_mesh = None
-    sem_paths = [folder / f"{n}.semantic.png" for n in names]
-    inst_paths = [folder / f"{n}.instance.png" for n in names]
+    sem_paths = [Path(f"{s}.semantic.png") for s in stems]
+    inst_paths = [Path(f"{s}.instance.png") for s in stems]
     have = [p.is_file() for p in sem_paths] + [p.is_file() for p in inst_paths]
     registry = classes
-    if any(have) and not (folder / "classes.json").is_file():
+    classes_json = _find_up(folder, entries[0][0], "classes.json")
+    if any(have) and classes_json is None:
         warnings.warn(f"{folder}: label files found but no classes.json naming their ids; "
                       f"labels are skipped", stacklevel=2)
-    elif (folder / "classes.json").is_file():
+    elif classes_json is not None:
         try:
-            file_classes = ClassRegistry.from_json(read_json(folder / "classes.json"))
+            file_classes = ClassRegistry.from_json(read_json(classes_json))
         except (KeyError, TypeError) as e:
-            raise ValueError(f"{folder / 'classes.json'}: expected ClassRegistry.to_json() "
+            raise ValueError(f"{classes_json}: expected ClassRegistry.to_json() "
                              f"records with id, name, prompts, thing, color ({e!r})") from None
         registry = classes if classes is not None else file_classes
         table = registry.remap_table(file_classes)
@@ -118,8 +170,9 @@ def load_sevenscenes(folder: str | Path, *, classes: ClassRegistry | None = None
                 raise FileNotFoundError(f"{folder}: labels are incomplete: " +
                                         _missing("label", lacking))
             semantic, instance = readers.label_stacks(sem_paths, inst_paths, table, thing, hw)
-        if (folder / "gt_mesh.ply").is_file():
-            gt_mesh = _read_label_mesh(folder / "gt_mesh.ply", table, thing)
+        mesh_path = _find_up(folder, entries[0][0], "gt_mesh.ply")
+        if mesh_path is not None:
+            gt_mesh = _read_label_mesh(mesh_path, table, thing)
     return Scene(rgb=rgb, depth=depth, K=K, c2w=c2w, names=names, classes=registry,
                  semantic=semantic, instance=instance, gt_mesh=gt_mesh,
                  name=name or folder.name, outdoor=False, source=str(folder))
