@@ -37,7 +37,38 @@ def set_key(config: ml_collections.ConfigDict, dotted: str, value) -> None:
         node = node[part]
     if parts[-1] not in node:
         raise KeyError(f"config has no key {dotted!r}")
-    node[parts[-1]] = value
+    try:
+        node[parts[-1]] = value
+    except TypeError:
+        raise TypeError(f"config.{dotted} expects a {type(node[parts[-1]]).__name__}, got "
+                        f"{type(value).__name__} {value!r}") from None
+
+
+BASE_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "base.py"
+
+
+def base_defaults() -> ml_collections.ConfigDict:
+    """configs/base.py: the one place every default lives (docs/method.md)."""
+    return load_config(str(BASE_CONFIG))
+
+
+def complete_from_defaults(stored: dict, defaults: ml_collections.ConfigDict
+                           ) -> tuple[ml_collections.ConfigDict, list[str]]:
+    """A stored (older) config with every key it lacks taken from `defaults`; also the
+    dotted keys it filled, so the caller can say which behaviour comes from today's defaults."""
+    filled: list[str] = []
+
+    def fill(node: dict, ref: dict, prefix: str) -> dict:
+        out = dict(node)
+        for key, value in ref.items():
+            if key not in out:
+                out[key] = value
+                filled.append(prefix + key + (".*" if isinstance(value, dict) else ""))
+            elif isinstance(value, dict) and isinstance(out[key], dict):
+                out[key] = fill(out[key], value, f"{prefix}{key}.")
+        return out
+
+    return ml_collections.ConfigDict(fill(stored, defaults.to_dict(), "")), filled
 
 
 def workdir_of(config: ml_collections.ConfigDict) -> Path:

@@ -1,4 +1,4 @@
-"""The class registry: names, prompt words, thing/stuff, colour (DESIGN section 3).
+"""The class registry: names, prompt words, thing/stuff, colour (docs/conventions.md).
 
 Semantic id 0 is unknown/void; classes are 1..C in registry order. Several prompt words
 may map to one class ("sofa. couch"). Stuff classes have no instances.
@@ -58,6 +58,32 @@ class ClassInfo:
     color: tuple[int, int, int]
 
 
+def _parse_spec(spec: str, index: int) -> ClassInfo:
+    """One 'name|prompt. words|thing or stuff[|r,g,b]' entry; ValueError says what is wrong."""
+    if not isinstance(spec, str):
+        raise ValueError(f"expected a string 'name|prompt words|thing or stuff[|r,g,b]', got "
+                         f"{type(spec).__name__}")
+    parts = [p.strip() for p in spec.split("|")]
+    if len(parts) not in (3, 4):
+        raise ValueError(f"expected 3 or 4 '|'-separated fields 'name|prompt words|thing or "
+                         f"stuff[|r,g,b]', got {len(parts)}")
+    if parts[2] not in ("thing", "stuff"):
+        raise ValueError(f"third field must be thing or stuff, got {parts[2]!r}")
+    prompts = tuple(w.strip().lower() for w in parts[1].replace(",", ".").split(".") if w.strip())
+    if not parts[0] or not prompts:
+        raise ValueError("needs a class name and at least one prompt word")
+    if len(parts) == 4:
+        try:
+            color = tuple(int(v) for v in parts[3].split(","))
+        except ValueError:
+            color = ()
+        if len(color) != 3 or not all(0 <= v <= 255 for v in color):
+            raise ValueError(f"colour must be three integers 'r,g,b' in 0..255, got {parts[3]!r}")
+    else:
+        color = tuple(int(v) for v in NYU40_PALETTE[1 + index % (len(NYU40_PALETTE) - 1)])
+    return ClassInfo(parts[0], prompts, parts[2] == "thing", color)
+
+
 @dataclasses.dataclass(frozen=True)
 class ClassRegistry:
     """Ordered classes; semantic id of classes[i] is i + 1."""
@@ -80,23 +106,25 @@ class ClassRegistry:
                 raise ValueError(f"class {c.name!r} needs a name and non-empty prompt words")
 
     @classmethod
-    def from_specs(cls, specs: Iterable[str]) -> "ClassRegistry":
-        """Parse config specs 'name|prompt. words|thing|r,g,b' (colour optional: NYU40 order)."""
-        out = []
+    def from_specs(cls, specs: Iterable[str] | str) -> "ClassRegistry":
+        """Parse config specs 'name|prompt. words|thing|r,g,b' (colour optional: NYU40 order).
+
+        Every malformed entry is named in one error (config.data.classes[i] and its text).
+        """
+        if isinstance(specs, str):
+            raise ValueError(f"config.data.classes must be a list of 'name|prompt words|thing or "
+                             f"stuff[|r,g,b]' strings, got the single string {specs!r}")
+        out, bad = [], []
         for i, spec in enumerate(specs):
-            parts = [p.strip() for p in str(spec).split("|")]
-            if len(parts) not in (3, 4) or parts[2] not in ("thing", "stuff"):
-                raise ValueError(
-                    f"class spec {spec!r}: expected 'name|prompt words|thing or stuff[|r,g,b]'")
-            prompts = tuple(w.strip().lower() for w in parts[1].replace(",", ".").split(".")
-                            if w.strip())
-            if len(parts) == 4:
-                color = tuple(int(v) for v in parts[3].split(","))
-                if len(color) != 3 or not all(0 <= v <= 255 for v in color):
-                    raise ValueError(f"class spec {spec!r}: colour must be 'r,g,b' in 0..255")
-            else:
-                color = tuple(int(v) for v in NYU40_PALETTE[1 + i % (len(NYU40_PALETTE) - 1)])
-            out.append(ClassInfo(parts[0], prompts, parts[2] == "thing", color))
+            try:
+                out.append(_parse_spec(spec, i))
+            except ValueError as e:
+                bad.append(f"config.data.classes[{i}] {spec!r}: {e}")
+        if bad:
+            raise ValueError("\n".join(bad))
+        if not out:
+            raise ValueError("config.data.classes is empty: give at least one class "
+                             "('name|prompt words|thing or stuff[|r,g,b]')")
         return cls(tuple(out))
 
     def to_specs(self) -> list[str]:

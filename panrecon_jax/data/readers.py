@@ -18,6 +18,7 @@ import numpy as np
 
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import LazyFrames
+from panrecon_jax.errors import UserInputError
 from panrecon_jax.workdir import read_image
 
 
@@ -36,6 +37,19 @@ def read_matrix(path: str | Path, shape: tuple[int, int], *, what: str = "matrix
         raise ValueError(f"{path}: {what} file must hold {shape[0]}x{shape[1]} = "
                          f"{shape[0] * shape[1]} numbers, found {values.size}")
     return values.reshape(shape)
+
+
+def read_matrices(paths: Sequence[Path], shape: tuple[int, int], *, what: str) -> np.ndarray:
+    """float64 [N, *shape] from one text file per frame; every bad or missing file is named."""
+    out, problems = [], []
+    for path in paths:
+        try:
+            out.append(read_matrix(path, shape, what=what))
+        except (FileNotFoundError, ValueError) as e:
+            problems.append(str(e))
+    if problems:
+        raise UserInputError(problems)
+    return np.stack(out)
 
 
 def read_rows(path: str | Path, width: int, *, what: str) -> np.ndarray:
@@ -123,6 +137,102 @@ def image_hw(path: Path) -> tuple[int, int]:
     return int(img.shape[0]), int(img.shape[1])
 
 
+def files_without_depth(folders: Sequence[Path]) -> list[str]:
+    """Problems for 7-Scenes-style frames that have a colour or pose file but no depth PNG
+    (the frame list comes from the depth files, so such frames would vanish silently)."""
+    out = []
+    for folder in folders:
+        others = numbered_files(folder, r"frame-(\d+)\.(?:color\.(?:png|jpg)|pose\.txt)")
+        depth = numbered_files(folder, r"frame-(\d+)\.depth\.png")
+        lacking = [f"frame-{i:06d}" for i in others if i not in depth]
+        if lacking:
+            out.append(f"{folder}: {len(lacking)} frames have a colour or pose file but no "
+                       f"frame-XXXXXX.depth.png: {lacking[:10]}" + (" ..." if len(lacking) > 10 else ""))
+    return out
+
+
+# ---- cheap file checks: header and end marker, no decode ----------------------------------
+@dataclasses.dataclass(frozen=True)
+class ImageHeader:
+    """What an image file says about itself without decoding its pixels."""
+
+    height: int
+    width: int
+    channels: int
+    bit_depth: int  # bits per sample
+    complete: bool  # the file ends with its format's end marker (PNG IEND, JPEG EOI)
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return self.height, self.width
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # PNG colour type -> channels (palette: RGB)
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_header(data: bytes) -> tuple[int, int, int, int] | None:
+    """(H, W, channels, bits) from the first SOF segment of JPEG bytes, None if not found."""
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+            pos += 2
+            continue
+        length = int.from_bytes(data[pos + 2:pos + 4], "big")
+        if marker in _JPEG_SOF and pos + 10 <= len(data):
+            bits = data[pos + 4]
+            h, w = int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+            return h, w, data[pos + 9], bits
+        pos += 2 + length
+    return None
+
+
+def image_header(path: str | Path) -> ImageHeader:
+    """Size, channels, bit depth and completeness of a PNG or JPEG from its first and last
+    bytes (other formats are decoded); ValueError naming the file when it is not an image."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: image file not found")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+        f.seek(max(0, size - 64))
+        tail = f.read()
+    if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) >= 26:
+        w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        return ImageHeader(h, w, _PNG_CHANNELS.get(head[25], 0), head[24],
+                           b"IEND" in tail[-16:])
+    if head.startswith(b"\xff\xd8"):
+        found = _jpeg_header(head)
+        if found is None and size > len(head):  # large EXIF block before the frame header
+            found = _jpeg_header(path.read_bytes())
+        if found is None:
+            raise ValueError(f"{path}: JPEG without a frame header (corrupt file)")
+        h, w, c, bits = found
+        return ImageHeader(h, w, c, bits, b"\xff\xd9" in tail.rstrip(b"\x00")[-4:])
+    img = read_image(path, unchanged=True)  # any other format OpenCV reads: decode it
+    bits = 8 * img.dtype.itemsize
+    return ImageHeader(img.shape[0], img.shape[1], 1 if img.ndim == 2 else img.shape[2], bits,
+                       True)
+
+
+def _aspect_problem(hw: tuple[int, int], ref_hw: tuple[int, int], what: str,
+                    tol: float = 0.01) -> str | None:
+    """Why an image of hw cannot be resized onto ref_hw, or None when the aspects agree."""
+    a, b = hw[1] / hw[0], ref_hw[1] / ref_hw[0]
+    if abs(a / b - 1) <= tol:
+        return None
+    return (f"{what} is {hw[1]}x{hw[0]} (aspect {a:.3f}) but the depth frames are "
+            f"{ref_hw[1]}x{ref_hw[0]} (aspect {b:.3f}); resizing would distort it")
+
+
 # ---- frame readers ------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class ColorReader:
@@ -130,6 +240,19 @@ class ColorReader:
 
     height: int
     width: int
+    # True when the loader has the intrinsics of both cameras (then another aspect is its
+    # business); False: a colour image of another aspect ratio than depth is an error
+    both_intrinsics: bool = False
+
+    def header_problem(self, h: ImageHeader) -> str | None:
+        """Why this colour file cannot be read onto the depth frames, None if it can."""
+        if h.bit_depth != 8 or h.channels not in (1, 3, 4):
+            return (f"colour must be an 8-bit RGB (or grey) image, got {h.channels} channels "
+                    f"of {h.bit_depth} bits")
+        problem = None if self.both_intrinsics else _aspect_problem(
+            h.hw, (self.height, self.width), "colour")
+        return problem and (problem + "; register the colour to the depth camera first (only "
+                            "a loader given both cameras' intrinsics may resize across aspects)")
 
     def __call__(self, path: Path) -> np.ndarray:
         img = read_image(path)
@@ -147,6 +270,16 @@ class DepthPNGReader:
     scale: float = 1000.0
     depth_max: float = 0.0  # metres; beyond -> 0 (0 = keep all)
     invalid: int | None = None  # raw value meaning "no measurement" besides 0 (7-Scenes: 65535)
+
+    def header_problem(self, h: ImageHeader) -> str | None:
+        """Why this file is not integer depth, None if it is (8-bit PNGs hold at most 255 units)."""
+        if h.channels != 1:
+            return f"depth must be a single-channel 16-bit PNG, got {h.channels} channels"
+        if h.bit_depth != 16:
+            return (f"depth PNG is {h.bit_depth}-bit; depth must be 16-bit (uint16, "
+                    f"{self.scale:g} units per metre = config.data.depth_scale): an 8-bit PNG "
+                    f"holds at most 255 units ({255 / self.scale:.3f} m)")
+        return None
 
     def __call__(self, path: Path) -> np.ndarray:
         raw = read_image(path, unchanged=True)
@@ -188,6 +321,12 @@ class SemanticReader:
     height: int
     width: int
 
+    def header_problem(self, h: ImageHeader) -> str | None:
+        """Why this label file cannot be read onto the frames (nearest resize keeps the aspect)."""
+        if h.channels != 1:
+            return f"label image must be single-channel (8 or 16 bit), got {h.channels} channels"
+        return _aspect_problem(h.hw, (self.height, self.width), "label image")
+
     def __call__(self, path: Path) -> np.ndarray:
         return lookup(self.table, _read_label(path, self.height, self.width)).astype(np.uint16)
 
@@ -205,6 +344,9 @@ class InstanceReader:
     semantic: SemanticReader
     thing: np.ndarray
     panoptic_base: int = 0
+
+    def header_problem(self, h: ImageHeader) -> str | None:
+        return self.semantic.header_problem(h)
 
     def __call__(self, path: Path) -> np.ndarray:
         sem = self.semantic(self.semantic_of[Path(path)])
@@ -224,3 +366,41 @@ def label_stacks(sem_paths: Sequence[Path], inst_paths: Sequence[Path], table: n
     inst = InstanceReader(dict(zip(map(Path, inst_paths), map(Path, sem_paths))), sem,
                           np.asarray(thing, bool), panoptic_base)
     return (LazyFrames(sem_paths, sem, hw, np.uint16), LazyFrames(inst_paths, inst, hw, np.uint16))
+
+
+def stack_problems(stack, what: str) -> tuple[dict[str, list[Path]], list[str]]:
+    """Cheap checks of every file of a LazyFrames stack: a readable header, the format's end
+    marker (a truncated file), the reader's expectations (`reader.header_problem`), and one
+    size for all frames. Returns ({problem: [files]}, notes); in-memory stacks have none."""
+    problems: dict[str, list[Path]] = {}
+    notes: list[str] = []
+    if not isinstance(stack, LazyFrames):
+        return problems, notes
+    check = getattr(stack.reader, "header_problem", None)
+    sizes: dict[tuple[int, int], list[Path]] = {}
+    for path in stack.paths:
+        try:
+            h = image_header(path)
+        except (FileNotFoundError, ValueError) as e:
+            problems.setdefault(str(e).split(": ", 1)[-1], []).append(path)
+            continue
+        if not h.complete:
+            problems.setdefault(f"{what} file is truncated (no end marker): re-export or "
+                                f"remove the frame", []).append(path)
+        problem = check(h) if check else None
+        if problem:
+            problems.setdefault(problem, []).append(path)
+        sizes.setdefault(h.hw, []).append(path)
+    if len(sizes) > 1:
+        common = max(sizes, key=lambda hw: len(sizes[hw]))
+        for hw, paths in sizes.items():
+            if hw != common:
+                problems.setdefault(f"{what} frame is {hw[1]}x{hw[0]} but the other {what} "
+                                    f"frames are {common[1]}x{common[0]}", []).extend(paths)
+    frame_hw = tuple(stack.shape[1:3])
+    flagged = {p for paths in problems.values() for p in paths}
+    for hw, paths in sizes.items():
+        if hw != frame_hw and not flagged.intersection(paths):
+            notes.append(f"{what}: {len(paths)} frames of {hw[1]}x{hw[0]} are resized to the "
+                         f"depth size {frame_hw[1]}x{frame_hw[0]}; the depth camera's K is used")
+    return problems, notes

@@ -21,6 +21,9 @@ from panrecon_jax.data import camera
 from panrecon_jax.data.classes import ClassRegistry
 
 
+MIN_MEDIAN_DEPTH_M = 0.1  # a frame's median depth below this is a wrong depth scale
+
+
 class FrameStack(Protocol):
     """Array-like of frames: len, shape, dtype, integer / index-array indexing."""
 
@@ -197,7 +200,7 @@ class Scene:
         n = len(self.names)
         idx = np.unique(np.linspace(0, n - 1, min(n, max_checked)).round().astype(int))
         limit = 200.0 if self.outdoor else 20.0
-        empty, far = [], []
+        empty, far, near = [], [], []
         for i in idx:
             d = np.asarray(self.depth[int(i)], np.float32)
             valid = np.isfinite(d) & (d > 0)
@@ -205,6 +208,15 @@ class Scene:
                 empty.append(self.names[i])
             elif np.median(d[valid]) > limit:
                 far.append((self.names[i], float(np.median(d[valid]))))
+            elif np.median(d[valid]) < MIN_MEDIAN_DEPTH_M:
+                near.append((self.names[i], float(np.median(d[valid]))))
+        if len(empty) == len(idx):
+            raise ValueError(f"{self._where()}: no valid depth pixel in any of {len(idx)} frames "
+                             f"checked (all zero or beyond data.depth_max)")
+        if near:
+            raise ValueError(f"{self._where()}: median depth {near[0][1]:.3f} m in frame "
+                             f"{near[0][0]!r} is below {MIN_MEDIAN_DEPTH_M} m; the depth scale "
+                             f"is likely wrong (config.data.depth_scale = raw units per metre)")
         if empty:
             warnings.warn(f"{self._where()}: frames with no valid depth pixel: {empty[:20]}",
                           stacklevel=3)
