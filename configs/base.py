@@ -61,7 +61,7 @@ def get_config() -> ml_collections.ConfigDict:
     s.depth_max_m = 8.0
     s.grazing_deg = 78.0  # ray-normal angle with 50% dropout ...
     s.grazing_soft_deg = 2.0  # ... over a logistic of this width (deg)
-    s.edge_rel = 0.05  # a 3x3 depth range above this share of depth is an edge: dropped
+    s.edge_deg = 85.0  # depth steps steeper than a surface at this angle are edges: dropped
     s.dark_level = 0.12  # luminance (0-1) below which returns get lost, linearly to black ...
     s.dark_drop = 0.8  # ... where the loss probability reaches this
     s.hole_scale_px = 6.0  # correlation length of those holes (px)

@@ -50,8 +50,8 @@ def stand_in_mesh(scene, noise_mm: float, seed: int, tol: float = 0.05):
     cols = visibility.columns(v)
     seen = np.zeros(len(v), bool)
     for f in range(scene.num_frames):
-        idx, _, _ = visibility.seen_vertices(cols, scene.K[f], scene.c2w[f],
-                                             np.asarray(scene.depth[f], np.float32), tol=tol)
+        idx, _, _ = visibility.seen_vertices(cols, scene.K[f], scene.eval_c2w[f],
+                                             scene.eval_depth(f), tol=tol)  # GT side: exact
         seen[idx] = True
     faces = np.asarray(gt.faces)
     faces = faces[seen[faces].all(axis=1)]

@@ -49,7 +49,7 @@ def main(argv):
     for i in range(test.num_frames):
         K, h, w = scaled_camera(test.K[i], test.height, test.width, _SCALE.value)
         pred = render_image(params, K, test.c2w[i], h, w, run.norm, config.field)["depth"]
-        obs = np.asarray(test.depth[i], np.float32)
+        obs = test.eval_depth(i)  # exact depth where the sensor is simulated
         ys = np.clip(np.round((np.arange(h) + 0.5) / _SCALE.value - 0.5).astype(int), 0,
                      test.height - 1)
         xs = np.clip(np.round((np.arange(w) + 0.5) / _SCALE.value - 0.5).astype(int), 0,

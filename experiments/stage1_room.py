@@ -57,8 +57,8 @@ def main(argv):
                         chunk=int(config.geometry.chunk),
                         min_fragment_frac=float(config.geometry.min_fragment_frac), params=params)
     mesh_s = time.perf_counter() - t1
-    m = mesh_metrics(mesh, scene.gt_mesh, K=scene.K[train_idx], c2w=scene.c2w[train_idx],
-                     depth=np.asarray(scene.depth[train_idx]),
+    m = mesh_metrics(mesh, scene.gt_mesh, K=scene.K[train_idx], c2w=scene.eval_c2w[train_idx],
+                     depth=lambda k: scene.eval_depth(int(train_idx[k])),  # exact: GT side
                      n_samples=int(config.eval.mesh_samples),
                      threshold_m=float(config.eval.fscore_threshold_m))
     rec = [json.loads(x) for x in open(os.path.join(workdir, "metrics.jsonl"))]

@@ -72,8 +72,8 @@ def _mesh_metrics(r, mesh) -> dict | None:
     from panrecon_jax.evaluation.mesh import mesh_metrics
 
     e = r.config.eval
-    m = mesh_metrics(mesh, r.scene.gt_mesh, K=r.scene.K, c2w=r.scene.c2w,
-                     depth=lambda i: np.asarray(r.scene.depth[i], np.float32),
+    m = mesh_metrics(mesh, r.scene.gt_mesh, K=r.scene.K, c2w=r.scene.eval_c2w,
+                     depth=r.scene.eval_depth,  # exact poses / depth: GT-side cull
                      n_samples=int(e.mesh_samples), threshold_m=float(e.fscore_threshold_m),
                      seed=int(r.config.seed), cull_margin_m=float(e.cull_margin_m))
     return {k: float(m[k]) for k in ("acc_cm", "comp_cm", "chamfer_l1_cm", "fscore_5cm")}
@@ -185,7 +185,7 @@ def run_export(r) -> None:
 
 def _instance_class(r) -> np.ndarray | None:
     """int [N + 1]: the association's class of every global id, if outputs are fused by it."""
-    if not bool(r.config.export.get("consistent_panoptic", False)):
+    if not bool(r.config.export.consistent_panoptic):
         return None
     return np.asarray(np.load(r.path("association", "vertices.npz"))["instance_class"])
 

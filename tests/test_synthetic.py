@@ -21,7 +21,7 @@ ROOM_FRAMES, H, W = 12, 60, 80
 def _config(source="synthetic_room", **synthetic_overrides):
     name = "synthetic_street.py" if source == "synthetic_street" else "smoke.py"
     over = {"data.synthetic.num_frames": ROOM_FRAMES, "data.synthetic.height": H,
-            "data.synthetic.width": W}
+            "data.synthetic.width": W, "data.synthetic.sensor": "clean"}  # exact (test_sensor.py)
     over.update({f"data.synthetic.{k}": v for k, v in synthetic_overrides.items()})
     return load_config(str(REPO / "configs" / name), over)
 
@@ -196,7 +196,8 @@ def test_unknown_source_is_an_error_naming_it():
 # ---- street ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def street():
-    return synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=10))
+    return synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=10,
+                                                  street_depth="dense"))
 
 
 def test_street_class_list_matches_the_config():
@@ -278,7 +279,8 @@ def test_make_scene_script_writes_a_loadable_scene(tmp_path):
     cmd = [sys.executable, str(REPO / "experiments/make_scene.py"),
            f"--config={REPO / 'configs/smoke.py'}", f"--out={out}",
            "--config.data.synthetic.num_frames=3", "--config.data.synthetic.height=24",
-           "--config.data.synthetic.width=32", "--config.data.synthetic.mesh_subdivisions=0"]
+           "--config.data.synthetic.width=32", "--config.data.synthetic.mesh_subdivisions=0",
+           "--config.data.synthetic.sensor=clean"]
     subprocess.run(cmd, check=True, capture_output=True, cwd=REPO, timeout=120)
     assert (out / "preview.png").is_file() and (out / "gt_mesh.ply").is_file()
     back = load_sevenscenes(out, classes=ClassRegistry.from_specs(synthetic_room.ROOM_CLASSES))

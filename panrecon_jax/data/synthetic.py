@@ -4,7 +4,9 @@
 "synthetic_street"), config.data.synthetic.* and config.seed, and returns a `Scene` with
 rgb, z-depth, OpenCV c2w poses, K, GT semantic / instance maps (uint16, instance ids global
 and stable across frames, stuff = 0) and the labelled GT mesh (world metres, vertex
-attributes 'semantic' and 'instance'). Deterministic from the seed.
+attributes 'semantic' and 'instance'). Deterministic from the seed. With the default
+`data.synthetic.sensor = "realistic"`, rgb / depth / c2w carry simulated sensor error and
+the exact depth and poses are in `gt_depth` / `gt_c2w` (evaluation only).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from panrecon_jax.data.classes import instance_palette
 from panrecon_jax.data.scene import Scene
+from panrecon_jax.data.sensor import apply_sensor, sensor_mode
 from panrecon_jax.data.synthetic_room import ROOM_CLASSES, make_room
 from panrecon_jax.data.synthetic_street import STREET_CLASSES, make_street
 
@@ -24,13 +27,23 @@ __all__ = ["ROOM_CLASSES", "SOURCES", "STREET_CLASSES", "make_room", "make_stree
 
 
 def make_synthetic_scene(config) -> Scene:
-    """The synthetic Scene named by config.data.source, from config.seed."""
+    """The synthetic Scene named by config.data.source, from config.seed, as its sensor sees it.
+
+    config.data.synthetic.sensor = "realistic" gives depth noise and holes, RGB noise,
+    exposure and blur, and drifted poses (data/sensor.py), with the exact depth and poses
+    in gt_depth / gt_c2w for evaluation only; "clean" gives the exact rendering.
+    """
     source = str(config.data.source)
+    cfg, seed = config.data.synthetic, int(config.seed)
+    sensor_mode(cfg)  # a bad mode fails before the (slow) rendering
     if source == "synthetic_room":
-        return make_room(config.data.synthetic, seed=int(config.seed))
-    if source == "synthetic_street":
-        return make_street(config.data.synthetic, seed=int(config.seed))
-    raise ValueError(f"data.source={source!r} is not a synthetic scene; expected one of {SOURCES}")
+        scene, lidar = make_room(cfg, seed=seed), False
+    elif source == "synthetic_street":
+        scene, lidar = make_street(cfg, seed=seed), str(cfg.street_depth) == "lidar"
+    else:
+        raise ValueError(f"data.source={source!r} is not a synthetic scene; expected one of "
+                         f"{SOURCES}")
+    return apply_sensor(scene, cfg, seed=seed, lidar=lidar)
 
 
 def _depth_colors(depth: np.ndarray, max_depth: float) -> np.ndarray:

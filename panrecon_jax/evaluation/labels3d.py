@@ -63,8 +63,8 @@ def observed_gt_in_run_ids(scene, registry, *, margin_m: float = 0.05) -> trimes
     gt = trimesh.Trimesh(np.asarray(g.vertices), np.asarray(g.faces), process=False)
     gt.vertex_attributes = {"semantic": sem,
                             "instance": np.where(registry.thing_mask()[sem], inst, 0)}
-    return observed_part(gt, K=scene.K, c2w=scene.c2w,
-                         depth=lambda i: np.asarray(scene.depth[i], np.float32), margin_m=margin_m)
+    return observed_part(gt, K=scene.K, c2w=scene.eval_c2w, depth=scene.eval_depth,
+                         margin_m=margin_m)  # exact poses / depth: GT side
 
 
 def _scores(pred_sem, pred_inst, gt_sem, gt_inst, *, num_classes, thing, protocol):
