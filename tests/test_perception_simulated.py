@@ -10,7 +10,8 @@ from panrecon_jax.perception.features import feature_grid
 from panrecon_jax.perception.label_prep import prepare_labels
 from panrecon_jax.perception.quality import frame_quality
 from panrecon_jax.perception.simulated_features import OracleFeatures, class_embeddings
-from panrecon_jax.perception.simulated_masks import (PRESETS, SimulatedMasks, resolve_params,
+from panrecon_jax.perception.simulated_masks import (PRESETS, DetectorDraws, FrameView,
+                                                     SimulatedMasks, resolve_params,
                                                      simulate_detections)
 from perception_toy import CONFIGS, toy_config, toy_scene
 
@@ -94,11 +95,12 @@ def test_small_and_border_cut_instances_are_missed_more():
         sem[y0:y1, x0:x1] = registry.id_of("table")
         inst[y0:y1, x0:x1] = iid
     params = dict(PRESETS["realistic"], confusion=0.0, over_seg=0.0, under_seg=0.0,
-                  false_pos=0.0)
+                  false_pos=0.0, bleed=0.0, persistence=0.5)
     found = np.zeros(4)
     trials = 150
     for seed in range(trials):
-        dets = simulate_detections(sem, inst, registry, params, np.random.default_rng(seed))
+        dets = simulate_detections(sem, inst, registry, params,
+                                   DetectorDraws(seed, registry.num_classes), 0)
         for d in dets:
             hits = np.bincount(inst[d.mask], minlength=4)[1:]
             if d.class_id == registry.id_of("table") and hits.any():
@@ -114,10 +116,11 @@ def test_confusion_only_swaps_to_prompted_look_alikes():
     inst = np.zeros_like(sem)
     sem[10:50, 10:40], inst[10:50, 10:40] = registry.id_of("chair"), 1
     sem[10:50, 45:75], inst[10:50, 45:75] = registry.id_of("lamp"), 2
-    params = dict(PRESETS["easy"], confusion=1.0, false_pos=0.0)
+    params = dict(PRESETS["easy"], confusion=1.0, false_pos=0.0, persistence=0.5)
     names = set()
     for seed in range(20):
-        for d in simulate_detections(sem, inst, registry, params, np.random.default_rng(seed)):
+        for d in simulate_detections(sem, inst, registry, params,
+                                     DetectorDraws(seed, registry.num_classes), 0):
             if registry.classes[d.class_id - 1].thing:
                 names.add(registry.names[d.class_id - 1])
     assert names <= {"sofa", "plant"} and names  # chair -> sofa, lamp -> plant
@@ -129,6 +132,11 @@ def test_config_knobs_override_the_preset():
     params = resolve_params(config.perception.simulated)
     assert params["confusion"] == 0.0
     assert params["stuff_miss"] == PRESETS["hard"]["stuff_miss"]
+    assert params["persistence"] == config.perception.simulated.persistence
+    config.perception.simulated.persistence = 1.5
+    with pytest.raises(ValueError, match="persistence must be in"):
+        resolve_params(config.perception.simulated)
+    config.perception.simulated.persistence = 0.5
     config.perception.simulated.preset = "medium"
     with pytest.raises(ValueError, match="preset must be one of"):
         resolve_params(config.perception.simulated)
@@ -186,3 +194,176 @@ def test_feature_instance_offsets_repeat_across_frames():
     np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(feats.offsets(np.array([3, 5]))[0], feats.offsets(np.array([3]))[0])
     assert a.shape == (9, 12, 384) and a.dtype == np.float32
+
+
+# ---- persistence: errors per object, scores from belief only ------------------------------
+def object_grid(registry, name: str, n: int = 12, hw=(60, 120)):
+    """A wall with n separate same-class things (GT ids 1..n) on a grid; (sem, inst)."""
+    sem = np.full(hw, registry.id_of("wall"), np.int64)
+    inst = np.zeros_like(sem)
+    for k in range(n):
+        y, x = 4 + 28 * (k // 6), 4 + 19 * (k % 6)
+        sem[y:y + 22, x:x + 14], inst[y:y + 22, x:x + 14] = registry.id_of(name), k + 1
+    return sem, inst
+
+
+def per_object_views(registry, sem, inst, params, *, frames=40, seeds=range(4)):
+    """{(seed, GT id): [detected class or 0 for missed, per frame]} over `frames` frames."""
+    out = {}
+    for seed in seeds:
+        draws = DetectorDraws(seed, registry.num_classes)
+        for f in range(frames):
+            seen = {}
+            for d in simulate_detections(sem, inst, registry, params, draws, f):
+                hits = np.bincount(inst[d.mask], minlength=inst.max() + 1)
+                if hits[1:].any():
+                    seen[int(hits[1:].argmax()) + 1] = d.class_id
+            for k in range(1, inst.max() + 1):
+                out.setdefault((seed, k), []).append(seen.get(k, 0))
+    return out
+
+
+QUIET = dict(stuff_miss=0.0, miss_base=0.0, miss_small=0.0, miss_border=0.0, miss_far=0.0,
+             miss_occluded=0.0, confusion=0.0, bleed=0.0, boundary_px=0.0, jagged=0.0,
+             over_seg=0.0, under_seg=0.0, false_pos=0.0)
+
+
+def quiet(**knobs):
+    """The realistic preset with every failure mode off except `knobs`."""
+    return {**PRESETS["realistic"], **QUIET, **knobs}
+
+
+@pytest.mark.parametrize("persistence", [0.0, 1.0])
+def test_confusion_persists_per_object_at_1_and_is_independent_at_0(persistence):
+    registry = class_registry(toy_config())
+    cabinet = registry.id_of("cabinet")  # two look-alikes: table, box
+    sem, inst = object_grid(registry, "cabinet")
+    params = quiet(confusion=0.3, persistence=persistence)
+    views = per_object_views(registry, sem, inst, params)
+    wrong_share, same_wrong = [], []
+    for classes in views.values():
+        classes = np.array(classes)
+        assert (classes > 0).all()  # nothing is missed with the miss knobs at 0
+        wrong = classes[classes != cabinet]
+        wrong_share.append(wrong.size / classes.size)
+        if wrong.size:
+            same_wrong.append(np.bincount(wrong).max() / classes.size)
+    rate = np.mean(wrong_share)
+    assert abs(rate - 0.3) < 0.1, rate  # the marginal rate stays the knob's
+    if persistence == 1.0:  # a confused object is the same wrong class in every view
+        assert min(same_wrong) == 1.0 and len(same_wrong) < 0.5 * len(views), same_wrong
+    else:  # every object is confused now and then, as one or the other look-alike
+        assert len(same_wrong) == len(views) and np.mean(same_wrong) < 0.25, same_wrong
+
+
+@pytest.mark.parametrize("persistence", [0.0, 1.0])
+def test_misses_persist_per_object(persistence):
+    registry = class_registry(toy_config())
+    sem, inst = object_grid(registry, "chair")
+    params = quiet(miss_base=0.3, persistence=persistence)
+    missed = np.array([np.mean(np.array(c) == 0) for c in per_object_views(
+        registry, sem, inst, params).values()])
+    assert abs(missed.mean() - 0.3) < 0.1, missed.mean()
+    if persistence == 1.0:  # missed in all views or in none
+        assert set(np.unique(missed)) <= {0.0, 1.0}, missed
+    else:
+        assert ((missed > 0.05) & (missed < 0.7)).mean() > 0.9, missed
+
+
+def test_a_merged_pair_is_merged_in_every_view_at_persistence_1():
+    registry = class_registry(toy_config())
+    sem = np.full((60, 120), registry.id_of("floor"), np.int64)
+    inst = np.zeros_like(sem)
+    for k in range(6):  # six touching pairs of chairs: ids (2k + 1, 2k + 2)
+        x = 4 + 19 * k
+        for j, (y0, y1) in enumerate(((4, 20), (20, 36))):
+            sem[y0:y1, x:x + 14], inst[y0:y1, x:x + 14] = registry.id_of("chair"), 2 * k + j + 1
+    params = quiet(under_seg=0.5, persistence=1.0)
+    pairs_merged = 0
+    for seed in range(3):
+        draws = DetectorDraws(seed, registry.num_classes)
+        merged = []
+        for f in range(10):
+            dets = simulate_detections(sem, inst, registry, params, draws, f)
+            merged.append(sorted(tuple(np.unique(inst[d.mask & (inst > 0)])) for d in dets))
+        assert all(m == merged[0] for m in merged), (seed, merged)  # the same pairs each time
+        pairs_merged += sum(len(g) == 2 for g in merged[0])
+    assert 3 <= pairs_merged <= 15, pairs_merged  # of 18 pairs at rate 0.5
+
+
+def test_scores_are_independent_of_mask_quality_and_class_correctness():
+    """The same objects get the same scores whatever the masks and classes come out as."""
+    registry = class_registry(toy_config())
+    sem, inst = object_grid(registry, "cabinet")
+    clean = quiet(score_noise=0.6, persistence=0.5)
+    noisy = dict(clean, confusion=1.0, boundary_px=4.0, jagged=0.5, bleed=1.0)
+    wrong_scores = []
+    for f in range(5):
+        by_object = []
+        for params in (clean, noisy):
+            scores = {}
+            for d in simulate_detections(sem, inst, registry, params,
+                                         DetectorDraws(0, registry.num_classes), f):
+                thing = registry.classes[d.class_id - 1].thing
+                k = int(np.bincount(inst[d.mask], minlength=2)[1:].argmax()) + 1 if thing else 0
+                scores[k] = d.score
+                if params is noisy and d.class_id != registry.id_of("cabinet"):
+                    wrong_scores.append(d.score)
+            by_object.append(scores)
+        assert by_object[0] == by_object[1]
+    assert max(wrong_scores) > 0.8  # confidently wrong classes happen
+
+
+def test_persistence_0_ignores_the_object_habits():
+    """At persistence 0 a frame depends on its own draws only; at 1 on the habits."""
+    config = toy_config()
+    scene = toy_scene(config)
+    model = SimulatedMasks(scene, config)
+    sem, inst = model.true_labels(1)
+
+    class OtherHabits(DetectorDraws):
+        def habit(self, key):
+            return DetectorDraws(99, self.num_classes).habit(key)
+
+    for persistence, same in ((0.0, True), (1.0, False)):
+        params = dict(model.params, persistence=persistence)
+        a, b = (simulate_detections(sem, inst, model.registry, params,
+                                    cls(0, model.registry.num_classes), 1)
+                for cls in (DetectorDraws, OtherHabits))
+        equal = len(a) == len(b) and all(
+            (x.mask == y.mask).all() and x.class_id == y.class_id and x.score == y.score
+            for x, y in zip(a, b))
+        assert equal == same, persistence
+
+
+def test_footprints_bound_the_visible_pixels_and_see_occlusion(room):
+    config, scene = room
+    model = SimulatedMasks(scene, config)
+    ratios = []
+    for i in range(0, scene.num_frames, 3):
+        _, inst = model.true_labels(i)
+        view = model.view(i, inst)
+        for k, foot in view.footprint.items():
+            ratios.append((inst == k).sum() / max(foot, 1))
+    ratios = np.array(ratios)
+    assert np.mean(ratios <= 1.05) > 0.95, np.percentile(ratios, [50, 95, 99])
+    assert np.mean(ratios < 0.6) > 0.1  # some objects are partly hidden
+
+
+def test_occluded_and_far_things_are_missed_more():
+    registry = class_registry(toy_config())
+    sem, inst = object_grid(registry, "chair", n=2)
+    params = quiet(miss_far=0.4, miss_occluded=0.5,
+                  persistence=0.5)
+    depth = np.ones(sem.shape, np.float32)
+    depth[inst == 2] = 8.0  # object 2 is far
+    found = np.zeros((2, 3))
+    for seed in range(60):
+        draws = DetectorDraws(seed, registry.num_classes)
+        for v, foot in enumerate(({1: 308, 2: 308}, {1: 1232, 2: 308})):  # 1: 25% visible
+            dets = simulate_detections(sem, inst, registry, params, draws, 0,
+                                       FrameView(depth, foot))
+            for d in dets:
+                found[v, int(np.bincount(inst[d.mask]).argmax())] += 1
+    near_whole, far, near_hidden = found[0, 1], found[0, 2], found[1, 1]
+    assert near_whole > far and near_whole > near_hidden + 10, found

@@ -1,48 +1,88 @@
-"""The `simulated` mask model: Grounded-SAM's failure modes applied to ground-truth labels.
+"""The `simulated` mask model: a stand-in for Grounded-SAM that fails per object, like it does.
 
 No weights can be downloaded here, so on synthetic scenes the open-vocabulary instance
-masks are made from the ground truth by a seeded noise model (np.random.Generator from
-config.seed and the frame index). Each failure mode the paper names or that Grounded-SAM
-shows on ScanNet / KITTI-360 is one knob:
+masks are made from the ground truth by a seeded noise model. It is a stand-in, not a
+detector. Real open-vocabulary detectors fail per object: the chair they call a sofa is a
+sofa from most views, the lamp they miss is missed again. So every failure mode has a
+per-object part and a per-frame part (`persistence`, below), and multi-view voting cannot
+average the errors away. Failure modes, one knob each (rate q):
 
 - partial labelling: classes missing from the prompt list stay unknown (by the registry's
-  name remap); a stuff region (a connected piece of one stuff class) is left unlabelled with
-  probability `stuff_miss`; pieces smaller than `min_region` of the frame are never detected.
-- missed detections: a thing instance is missed with probability
-  `miss_base + miss_small * exp(-area / SMALL_AREA) + miss_border * [cut by the border]`.
-- class confusion: with probability `confusion` the class becomes a similar prompted class
-  (`SIMILAR`: chair/sofa, table/cabinet, lamp/plant, car/truck, person/bicycle,
-  road/sidewalk, ...); classes without a prompted partner are never confused.
-- boundary noise: erosion or dilation by up to `boundary_px` pixels (at 240 rows, scaled
-  with the frame) and jagged edges from a low-resolution noise field of amplitude `jagged`.
-- over-segmentation: a thing instance is cut in two along a random line (`over_seg`);
-  under-segmentation: two touching instances of one class become one mask (`under_seg`).
-- false positives: Poisson(`false_pos`) blobs per frame with a random thing class.
-- scores: higher for masks closer to their true region (IoU), lower for confused classes,
-  with noise `score_noise`; in overlaps the better mask therefore tends to win.
+  name remap); a stuff region (a connected piece of one stuff class) is left unlabelled
+  with q = `stuff_miss`; pieces smaller than `min_region` of the frame are never detected.
+- missed things: q = `miss_base` + `miss_small` * exp(-area / SMALL_AREA) + `miss_border` *
+  [cut by the border] + `miss_far` * min(1, median depth / FAR_DEPTH_M) + `miss_occluded` *
+  (1 - visible share). The visible share is the object's pixels over its unoccluded
+  footprint: the union of the convex hulls of its GT mesh parts (connected pieces),
+  projected with K and the exact pose (1 without a GT mesh).
+- class confusion: q = `confusion`; the class becomes one of its prompted look-alikes
+  (`SIMILAR`: chair/sofa, table/cabinet, lamp/plant, car/truck, road/sidewalk, ...).
+- bleeding: q = `bleed`; a thing mask spills into the neighbouring region of one class (the
+  object's fixed preference among the classes around it), by BLEED_FRAC of its radius.
+- boundary noise: erosion or dilation by up to `boundary_px` pixels (at 240 rows, scaled)
+  and jagged edges from a low-resolution noise field of amplitude `jagged`.
+- over-segmentation: a thing cut in two along a random line (q = `over_seg`);
+  under-segmentation: two touching same-class things become one mask (q = `under_seg`).
+- false positives: Poisson(`false_pos`) blobs per frame with a random thing class. They are
+  per frame only (not anchored to anything in the scene), so voting does remove them.
 - instance ids: the detection order is shuffled, so ids are random in every frame.
+
+Persistence (config.perception.simulated.persistence, p in [0, 1]): each object (a GT thing
+instance, a stuff class, or a touching pair by its sorted GT ids) draws once, from
+(config.seed, its key) alone, a latent uniform u_obj per mode, the look-alike it becomes
+and its ranking of neighbour classes to bleed into. In each frame and mode, with probability
+p the object uses its own u_obj, else a fresh uniform; the mode fires when u < q. The
+marginal rate stays q (q of misses depends on the view), and at p = 1 an object that fires
+does so in every view where q allows: the same wrong class, the same bleed, missed where its
+odds are bad. At p = 0 every frame is independent. The boundary's erosion/dilation radius
+and the over-segmentation flag follow the same rule (cut direction and jagged edges are
+per frame).
+
+Scores are the detector's belief, never the truth: logit = SCORE_OBJECT * confidence (the
+object's latent normal mixed with a per-frame normal, correlation p across frames) +
+`score_noise` * normal + SCORE_SIZE * (log10(area share) + 2) - SCORE_BORDER * [cut by the
+border], area and cut of the object's true visible region. Nothing in a score comes from the
+mask's IoU with GT or from whether its class is right, so confidently wrong classes happen.
+Every per-frame draw of an object comes from its own generator (seed, frame, key), so a
+knob changes only what it controls.
 
 Preset values live in `PRESETS`; a config value >= 0 in config.perception.simulated
 overrides the preset's (-1 = use the preset). Calibration (raw per-frame labels vs GT on the
-default 100-frame synthetic room, frame-averaged mIoU, `experiments/perception_quality.py`):
-easy 79, realistic 62 (target 55-65, Grounded-SAM on ScanNet), hard 37. The knobs were set
-from the failure rates above and adjusted by hand between measurements; nothing in the
-model looks at a metric.
+default 100-frame synthetic room at persistence 0.5, frame-averaged mIoU over seeds 0-2,
+`experiments/perception_quality.py`, README "Simulated preset quality"): CALIBRATION.
+Knob values were set by hand between measurements; nothing in the model reads a metric.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import ml_collections
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from panrecon_jax.config import class_registry
+from panrecon_jax.data import camera
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import Scene
 from panrecon_jax.perception.label_prep import Detection
 
 SMALL_AREA = 0.01  # share of the frame below which instances get hard to detect (ours)
 BASE_ROWS = 240  # boundary_px is given at this frame height and scaled to the real one
+FAR_DEPTH_M = 8.0  # median depth at which the distance term of a miss saturates (ours)
+NEAR_M = 0.05  # mesh vertices nearer the camera plane are left out of the footprint
+BLEED_FRAC = 0.5  # a bleeding mask grows by this share of its equivalent radius (ours)
+BLEED_MAX_FRAC = 0.1  # ... by at most this share of the frame height (ours)
+# Score logit weights (ours): the object's confidence, the detection's size, a border cut
+SCORE_OBJECT, SCORE_SIZE, SCORE_BORDER = 1.0, 0.8, 0.5
+# Object keys (kind, ids...): things by GT instance id, stuff (and thing pixels without an
+# instance) by class, touching pairs by their sorted GT ids; FRAME keys frame-level draws.
+THING, STUFF, PAIR, FRAME = 1, 2, 3, 4
+# Failure modes with a per-object part: one latent and one per-frame uniform each
+MODES = ("miss", "confusion", "over_seg", "bleed", "under_seg", "boundary")
+MODE = {name: k for k, name in enumerate(MODES)}
 
 # Pairs of classes (by name) that an open-vocabulary detector confuses; symmetric.
 SIMILAR = (
@@ -56,28 +96,35 @@ SIMILAR = (
 
 PRESETS = {
     "easy": dict(stuff_miss=0.05, min_region=0.002, miss_base=0.02, miss_small=0.15,
-                 miss_border=0.05, confusion=0.03, boundary_px=1.0, jagged=0.1,
-                 over_seg=0.02, under_seg=0.05, false_pos=0.1, score_noise=0.3),
+                 miss_border=0.05, miss_far=0.03, miss_occluded=0.1, confusion=0.03,
+                 bleed=0.03, boundary_px=1.0, jagged=0.1, over_seg=0.02, under_seg=0.05,
+                 false_pos=0.1, score_noise=0.3),
     "realistic": dict(stuff_miss=0.2, min_region=0.005, miss_base=0.08, miss_small=0.45,
-                      miss_border=0.15, confusion=0.06, boundary_px=2.5, jagged=0.3,
-                      over_seg=0.08, under_seg=0.25, false_pos=0.6, score_noise=0.6),
+                      miss_border=0.15, miss_far=0.1, miss_occluded=0.3, confusion=0.06,
+                      bleed=0.1, boundary_px=2.5, jagged=0.3, over_seg=0.08, under_seg=0.25,
+                      false_pos=0.6, score_noise=0.6),
     "hard": dict(stuff_miss=0.4, min_region=0.01, miss_base=0.15, miss_small=0.6,
-                 miss_border=0.25, confusion=0.18, boundary_px=4.0, jagged=0.5,
-                 over_seg=0.15, under_seg=0.4, false_pos=1.5, score_noise=0.9),
+                 miss_border=0.25, miss_far=0.2, miss_occluded=0.5, confusion=0.18,
+                 bleed=0.2, boundary_px=4.0, jagged=0.5, over_seg=0.15, under_seg=0.4,
+                 false_pos=1.5, score_noise=0.9),
 }
 KNOBS = tuple(PRESETS["realistic"])
 
 
 def resolve_params(sim: ml_collections.ConfigDict) -> dict[str, float]:
-    """The preset named by sim.preset, with every config knob >= 0 taking precedence."""
+    """The preset named by sim.preset, every config knob >= 0 taking precedence, + persistence."""
     if sim.preset not in PRESETS:
         raise ValueError(f"perception.simulated.preset must be one of {sorted(PRESETS)}, "
                          f"got {sim.preset!r}")
     params = dict(PRESETS[sim.preset])
     for knob in KNOBS:
-        value = sim.get(knob, -1.0)
+        value = sim[knob]
         if value is not None and float(value) >= 0:
             params[knob] = float(value)
+    persistence = float(sim.persistence)
+    if not 0.0 <= persistence <= 1.0:
+        raise ValueError(f"perception.simulated.persistence must be in [0, 1], got {persistence}")
+    params["persistence"] = persistence
     return params
 
 
@@ -92,21 +139,85 @@ def similar_partners(registry: ClassRegistry) -> list[np.ndarray]:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class Habit:
+    """What the detector does with one object whenever it sees it; drawn once per object."""
+
+    u: np.ndarray  # float [len(MODES)]: mode m fires (when the habit is used) if u[m] < q
+    pick: float  # uniform: which look-alike a confused object becomes
+    bleed_rank: np.ndarray  # float [C + 1]: it bleeds into the neighbour class ranked highest
+    confidence: float  # standard normal: how sure the detector is of this object
+
+
+class DetectorDraws:
+    """The model's randomness: habits from (seed, object key), frame draws from (seed, frame, key)."""
+
+    def __init__(self, seed: int, num_classes: int):
+        self.seed, self.num_classes = int(seed), int(num_classes)
+        self._habits: dict[tuple, Habit] = {}
+
+    def habit(self, key: tuple[int, ...]) -> Habit:
+        if key not in self._habits:
+            rng = np.random.default_rng([self.seed, 7, *key])
+            self._habits[key] = Habit(rng.random(len(MODES)), float(rng.random()),
+                                      rng.random(self.num_classes + 1),
+                                      float(rng.standard_normal()))
+        return self._habits[key]
+
+    def frame(self, frame: int, key: tuple[int, ...]) -> np.random.Generator:
+        return np.random.default_rng([self.seed, 8, int(frame), *key])
+
+
+class _FrameDraw:
+    """One object's draws in one frame: each mode takes its habit with prob. persistence."""
+
+    def __init__(self, habit: Habit, rng: np.random.Generator, persistence: float):
+        own = rng.random(len(MODES)) < persistence  # fixed draw count: knobs don't shift it
+        self.u = np.where(own, habit.u, rng.random(len(MODES)))
+        fresh_pick, fresh_rank = rng.random(), rng.random(habit.bleed_rank.shape)
+        self.pick = habit.pick if own[MODE["confusion"]] else fresh_pick
+        self.bleed_rank = habit.bleed_rank if own[MODE["bleed"]] else fresh_rank
+        w = np.sqrt(persistence)
+        self.confidence = w * habit.confidence + np.sqrt(1 - persistence) * rng.standard_normal()
+        self.noise = float(rng.standard_normal())
+        self.rng = rng  # cut directions and jagged edges
+
+    def fires(self, mode: str, q: float) -> bool:
+        return bool(self.u[MODE[mode]] < q)
+
+
+@dataclasses.dataclass
+class FrameView:
+    """What a detection's odds depend on besides the labels: distance and occlusion."""
+
+    depth: np.ndarray | None = None  # float [H, W] metres, 0 = none
+    footprint: dict[int, int] | None = None  # GT instance id -> unoccluded pixels in frame
+
+
+@dataclasses.dataclass
+class _Region:
+    mask: np.ndarray  # bool [H, W]
+    cls: int
+    is_thing: bool
+    key: tuple[int, ...]
+    ids: tuple[int, ...]  # GT instance ids in it (empty for stuff)
+
+
 def _regions(sem: np.ndarray, inst: np.ndarray, thing: np.ndarray, min_px: int):
-    """(mask bool [H, W], class id, is_thing) per true region: thing instances, stuff pieces."""
+    """True regions of one frame: thing instances, then pieces of stuff (one key per class)."""
     out = []
     is_thing_px = thing[sem] & (inst > 0)
     keys = np.unique(inst[is_thing_px]) if is_thing_px.any() else np.zeros(0, np.int64)
     for key in keys:
         m = is_thing_px & (inst == key)
-        cls = np.bincount(sem[m]).argmax()
-        out.append((m, int(cls), True))
+        out.append(_Region(m, int(np.bincount(sem[m]).argmax()), True, (THING, int(key)),
+                           (int(key),)))
     rest = (sem > 0) & ~is_thing_px
     for cls in np.unique(sem[rest]):
         n, comp, stats, _ = cv2.connectedComponentsWithStats(
             (rest & (sem == cls)).astype(np.uint8), connectivity=8)
         for k in np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_px) + 1:
-            out.append((comp == k, int(cls), bool(thing[cls])))
+            out.append(_Region(comp == k, int(cls), bool(thing[cls]), (STUFF, int(cls)), ()))
     return out
 
 
@@ -114,25 +225,37 @@ def _touches_border(mask: np.ndarray) -> bool:
     return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
 
 
-def _merge_touching(regions, p: float, rng: np.random.Generator):
-    """Under-segmentation: merge random pairs of touching same-class thing instances."""
-    things = [i for i, r in enumerate(regions) if r[2]]
-    if p <= 0 or len(things) < 2:
+def _merge_touching(regions: list[_Region], params: dict, draws: DetectorDraws, frame: int):
+    """Under-segmentation: touching same-class thing instances merge, per pair (sorted GT ids)."""
+    things = [i for i, r in enumerate(regions) if r.key[0] == THING]
+    if params["under_seg"] <= 0 or len(things) < 2:
         return regions
     kernel = np.ones((5, 5), np.uint8)
-    grown = {i: cv2.dilate(regions[i][0].astype(np.uint8), kernel).astype(bool) for i in things}
-    merged = dict()  # index -> index it was merged into
-    pairs = [(a, b) for ai, a in enumerate(things) for b in things[ai + 1:]
-             if regions[a][1] == regions[b][1] and (grown[a] & regions[b][0]).any()]
-    for k in rng.permutation(len(pairs)):
-        a, b = pairs[k]
-        if a in merged or b in merged or rng.random() >= p:
+    grown = {i: cv2.dilate(regions[i].mask.astype(np.uint8), kernel).astype(bool) for i in things}
+    root = list(range(len(regions)))
+
+    def find(i):
+        while root[i] != i:
+            i = root[i]
+        return i
+
+    for ai, a in enumerate(things):
+        for b in things[ai + 1:]:
+            if regions[a].cls != regions[b].cls or not (grown[a] & regions[b].mask).any():
+                continue
+            key = (PAIR, *sorted((regions[a].ids[0], regions[b].ids[0])))
+            draw = _FrameDraw(draws.habit(key), draws.frame(frame, key), params["persistence"])
+            if draw.fires("under_seg", params["under_seg"]):
+                ra, rb = find(a), find(b)
+                root[max(ra, rb)] = min(ra, rb)
+    out = []
+    for i, r in enumerate(regions):
+        if find(i) != i:
             continue
-        merged[b] = a
-    out = [list(r) for r in regions]
-    for b, a in merged.items():
-        out[a][0] = out[a][0] | regions[b][0]
-    return [tuple(r) for i, r in enumerate(out) if i not in merged]
+        group = [regions[j] for j in range(len(regions)) if find(j) == i]
+        mask = np.logical_or.reduce([g.mask for g in group])
+        out.append(_Region(mask, r.cls, r.is_thing, r.key, tuple(k for g in group for k in g.ids)))
+    return out
 
 
 def _split(mask: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
@@ -150,23 +273,43 @@ def _split(mask: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
     return parts
 
 
-def _noisy_boundary(mask: np.ndarray, params: dict, rng: np.random.Generator) -> np.ndarray:
-    """Erode or dilate by a random radius, then roughen the edge with a smooth noise field."""
+def _bleed(mask: np.ndarray, sem: np.ndarray, cls: int, rank: np.ndarray) -> np.ndarray:
+    """Grow a mask into the neighbouring region of one class: the highest-ranked around it."""
+    h = mask.shape[0]
+    r = int(np.clip(BLEED_FRAC * np.sqrt(mask.sum() / np.pi), 2, max(2, BLEED_MAX_FRAC * h)))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    ring = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool) & ~mask
+    around = np.unique(sem[ring])
+    around = around[(around > 0) & (around != cls)]
+    if around.size == 0:
+        return mask
+    target = around[np.argmax(rank[around])]
+    return mask | (ring & (sem == target))
+
+
+def _noisy_boundary(mask: np.ndarray, radius: int, jagged: float,
+                    rng: np.random.Generator) -> np.ndarray:
+    """Erode (radius < 0) or dilate by |radius| px, then roughen the edge with a noise field."""
     h, w = mask.shape
-    r_max = params["boundary_px"] * h / BASE_ROWS
-    r = int(round(rng.uniform(-r_max, r_max)))
     m = mask.astype(np.uint8)
-    if r != 0:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(r) + 1, 2 * abs(r) + 1))
-        m = cv2.dilate(m, kernel) if r > 0 else cv2.erode(m, kernel)
-    if params["jagged"] > 0 and m.any():
+    if radius != 0:
+        size = 2 * abs(radius) + 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+        m = cv2.dilate(m, kernel) if radius > 0 else cv2.erode(m, kernel)
+    if jagged > 0 and m.any():
         soft = cv2.GaussianBlur(m.astype(np.float32), (0, 0), max(1.0, 3.0 * h / BASE_ROWS))
         cell = max(4, h // 24)
         coarse = rng.standard_normal((h // cell + 2, w // cell + 2)).astype(np.float32)
         field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
         band = 4.0 * soft * (1.0 - soft)  # 1 on the edge, 0 far from it: no stray blobs
-        return soft + params["jagged"] * band * field > 0.5
+        return soft + jagged * band * field > 0.5
     return m.astype(bool)
+
+
+def _radius(u: float, params: dict, h: int) -> int:
+    """Signed erosion/dilation radius in px from a uniform u (0: most eroded, 1: most dilated)."""
+    r_max = params["boundary_px"] * h / BASE_ROWS
+    return int(round((2 * u - 1) * r_max))
 
 
 def _blob(hw: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
@@ -181,55 +324,141 @@ def _blob(hw: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     return m.astype(bool)
 
 
-def _score(quality: float, confused: bool, noise: float, rng: np.random.Generator) -> float:
-    """Detector confidence in [0.3, 0.95]: rises with mask IoU, falls for a wrong class."""
-    z = 5.0 * (quality - 0.6) - 1.0 * confused + noise * rng.standard_normal()
+def belief_score(confidence: float, noise: float, area: float, border: bool,
+                 score_noise: float) -> float:
+    """Detector confidence in [0.3, 0.95] from its belief alone (no GT quality, no class check).
+
+    confidence: the object's standard-normal confidence; noise: a standard normal of this
+    frame; area: share of the frame the detected object covers; border: it is cut by the border.
+    """
+    z = (SCORE_OBJECT * confidence + score_noise * noise
+         + SCORE_SIZE * (np.log10(max(area, 1e-6)) + 2.0) - SCORE_BORDER * border)
     return float(0.3 + 0.65 / (1.0 + np.exp(-z)))
 
 
+def thing_miss_rate(params: dict, area: float, border: bool, depth_m: float,
+                    visible: float) -> float:
+    """Miss probability of a thing: small, cut by the border, far (m), occluded (visible share)."""
+    q = (params["miss_base"] + params["miss_small"] * np.exp(-area / SMALL_AREA)
+         + params["miss_border"] * border
+         + params["miss_far"] * min(1.0, depth_m / FAR_DEPTH_M)
+         + params["miss_occluded"] * (1.0 - visible))
+    return float(np.clip(q, 0.0, 1.0))
+
+
+def _view_terms(region: _Region, view: FrameView) -> tuple[float, float]:
+    """(median depth m, 0 without depth; visible share of the unoccluded footprint, 1 unknown)."""
+    depth_m = 0.0
+    if view.depth is not None:
+        d = view.depth[region.mask]
+        d = d[np.isfinite(d) & (d > 0)]
+        depth_m = float(np.median(d)) if d.size else 0.0
+    visible = 1.0
+    if view.footprint is not None and region.ids:
+        foot = sum(view.footprint.get(k, 0) for k in region.ids)
+        if foot > 0:
+            visible = min(1.0, float(region.mask.sum()) / foot)
+    return depth_m, visible
+
+
 def simulate_detections(sem: np.ndarray, inst: np.ndarray, registry: ClassRegistry,
-                        params: dict, rng: np.random.Generator) -> list[Detection]:
-    """Noisy detections from true labels (see module docstring); order (= ids) shuffled.
+                        params: dict, draws: DetectorDraws, frame: int,
+                        view: FrameView | None = None) -> list[Detection]:
+    """Noisy detections of one frame from true labels (module docstring); order shuffled.
 
     sem: int [H, W] true classes already in prompt ids (0 = void or unprompted);
-    inst: int [H, W] true instance ids (0 = none), any numbering.
+    inst: int [H, W] true instance ids (0 = none), consistent across frames (they key the
+    objects' habits); params: resolve_params's dict (with persistence); frame: its index.
     """
     sem = np.asarray(sem, np.int64)
     inst = np.asarray(inst, np.int64)
+    view = view or FrameView()
     hw = sem.shape
     npx = sem.size
+    p = params["persistence"]
     thing = registry.thing_mask()
     partners = similar_partners(registry)
     regions = _regions(sem, inst, thing, max(1, int(params["min_region"] * npx)))
-    regions = _merge_touching(regions, params["under_seg"], rng)
+    regions = _merge_touching(regions, params, draws, frame)
     dets = []
-    for mask, cls, is_thing in regions:
-        area = mask.sum() / npx
-        if is_thing:
-            p_miss = (params["miss_base"] + params["miss_small"] * np.exp(-area / SMALL_AREA)
-                      + params["miss_border"] * _touches_border(mask))
+    for region in regions:
+        draw = _FrameDraw(draws.habit(region.key), draws.frame(frame, region.key), p)
+        area = region.mask.sum() / npx
+        border = _touches_border(region.mask)
+        if region.is_thing:
+            q_miss = thing_miss_rate(params, area, border, *_view_terms(region, view))
         else:
-            p_miss = params["stuff_miss"]
-        if rng.random() < p_miss:
+            q_miss = params["stuff_miss"]
+        if draw.fires("miss", q_miss):
             continue
-        confused = partners[cls].size > 0 and rng.random() < params["confusion"]
-        label = int(rng.choice(partners[cls])) if confused else cls
-        pieces = _split(mask, rng) if is_thing and rng.random() < params["over_seg"] else [mask]
+        cls = region.cls
+        label = cls
+        if partners[cls].size and draw.fires("confusion", params["confusion"]):
+            label = int(partners[cls][int(draw.pick * partners[cls].size)])
+        mask = region.mask
+        if region.is_thing and draw.fires("bleed", params["bleed"]):
+            mask = _bleed(mask, sem, cls, draw.bleed_rank)
+        over = region.is_thing and draw.fires("over_seg", params["over_seg"])
+        pieces = _split(mask, draw.rng) if over else [mask]
+        radius = _radius(draw.u[MODE["boundary"]], params, hw[0])
+        score = belief_score(draw.confidence, draw.noise, area, border, params["score_noise"])
         for piece in pieces:
-            noisy = _noisy_boundary(piece, params, rng)
-            if not noisy.any():
-                continue
-            quality = (noisy & mask).sum() / (noisy | mask).sum()
-            dets.append(Detection(noisy, label, _score(quality, confused, params["score_noise"],
-                                                       rng), registry.names[label - 1]))
+            noisy = _noisy_boundary(piece, radius, params["jagged"], draw.rng)
+            if noisy.any():
+                dets.append(Detection(noisy, label, score, registry.names[label - 1]))
+    rng = draws.frame(frame, (FRAME,))
     thing_ids = np.flatnonzero(thing)
     for _ in range(rng.poisson(params["false_pos"]) if thing_ids.size else 0):
-        blob = _noisy_boundary(_blob(hw, rng), params, rng)
+        blob = _noisy_boundary(_blob(hw, rng), _radius(rng.random(), params, hw[0]),
+                               params["jagged"], rng)
+        cls = int(rng.choice(thing_ids))
+        score = belief_score(rng.standard_normal(), rng.standard_normal(), blob.sum() / npx,
+                             _touches_border(blob), params["score_noise"])
         if blob.any():
-            cls = int(rng.choice(thing_ids))
-            dets.append(Detection(blob, cls, _score(0.0, False, params["score_noise"], rng),
-                                  registry.names[cls - 1]))
+            dets.append(Detection(blob, cls, score, registry.names[cls - 1]))
     return [dets[k] for k in rng.permutation(len(dets))]
+
+
+class MeshFootprints:
+    """Unoccluded image footprint of each GT instance: its mesh parts' convex hulls, filled."""
+
+    def __init__(self, mesh):
+        vertices = np.asarray(mesh.vertices, np.float64)
+        faces = np.asarray(mesh.faces, np.int64)
+        inst = np.asarray(mesh.vertex_attributes["instance"], np.int64)
+        n = len(vertices)
+        graph = coo_matrix((np.ones(faces.size), (np.repeat(faces[:, 0], 3), faces.ravel())),
+                           shape=(n, n))
+        _, part = connected_components(graph, directed=False)
+        keep = np.flatnonzero(inst > 0)
+        order = keep[np.argsort(part[keep], kind="stable")]
+        self.vertices, part = vertices[order], part[order]
+        self.starts = np.flatnonzero(np.r_[True, part[1:] != part[:-1]]) if order.size else \
+            np.zeros(0, np.int64)
+        self.ends = np.r_[self.starts[1:], len(order)].astype(np.int64)
+        self.part_instance = inst[order][self.starts]
+
+    def __call__(self, K: np.ndarray, c2w: np.ndarray, hw: tuple[int, int],
+                 ids: np.ndarray) -> dict[int, int]:
+        """{instance id: pixels of its footprint inside the frame} for the given ids.
+
+        K: [3, 3]; c2w: [4, 4] exact camera-to-world pose; hw: (H, W).
+        """
+        wanted = np.isin(self.part_instance, ids)
+        if not wanted.any():
+            return {}
+        uv, z = camera.project(self.vertices, K, c2w)
+        uv = np.clip(uv, -1e5, 1e5)
+        front = z > NEAR_M
+        canvases: dict[int, np.ndarray] = {}
+        for a, b, k in zip(self.starts[wanted], self.ends[wanted], self.part_instance[wanted]):
+            pts = uv[a:b][front[a:b]]
+            if len(pts) < 3:
+                continue
+            hull = cv2.convexHull(np.round(pts * 16).astype(np.int32))
+            canvas = canvases.setdefault(int(k), np.zeros(hw, np.uint8))
+            cv2.fillConvexPoly(canvas, hull, 1, lineType=cv2.LINE_8, shift=4)
+        return {k: int(c.sum()) for k, c in canvases.items()}
 
 
 class SimulatedMasks:
@@ -242,10 +471,13 @@ class SimulatedMasks:
         self.scene = scene
         self.registry = class_registry(config)
         self.params = resolve_params(config.perception.simulated)
-        self.seed = int(config.seed)
+        self.draws = DetectorDraws(int(config.seed), self.registry.num_classes)
         # GT ids -> prompt ids by class name (scene without its own registry: same ids)
         self.remap = (self.registry.remap_table(scene.classes) if scene.classes is not None
                       else np.arange(self.registry.num_classes + 1))
+        mesh = scene.gt_mesh
+        has_ids = mesh is not None and "instance" in getattr(mesh, "vertex_attributes", {})
+        self.footprints = MeshFootprints(mesh) if has_ids else None
 
     def true_labels(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(semantic in prompt ids, instance) int64 [H, W] of frame `index`."""
@@ -255,7 +487,16 @@ class SimulatedMasks:
                              f"semantic id {gt_sem.max()} outside its class registry")
         return self.remap[gt_sem], np.asarray(self.scene.instance[index], np.int64)
 
+    def view(self, index: int, inst: np.ndarray) -> FrameView:
+        """Depth and unoccluded footprints of frame `index` (exact pose, GT mesh)."""
+        footprint = None
+        if self.footprints is not None:
+            ids = np.unique(inst[inst > 0])
+            footprint = self.footprints(self.scene.K[index], self.scene.eval_c2w[index],
+                                        inst.shape, ids)
+        return FrameView(np.asarray(self.scene.depth[index], np.float32), footprint)
+
     def __call__(self, rgb: np.ndarray, index: int, name: str) -> list[Detection]:
         sem, inst = self.true_labels(index)
-        rng = np.random.default_rng([self.seed, int(index), 1])
-        return simulate_detections(sem, inst, self.registry, self.params, rng)
+        return simulate_detections(sem, inst, self.registry, self.params, self.draws,
+                                   int(index), self.view(index, inst))
