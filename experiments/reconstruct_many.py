@@ -110,7 +110,8 @@ def scene_command(args, scene: str, workdir: Path, extra: Sequence[str]) -> list
         cmd.append(f"--config={config}:{scene}")
     else:
         cmd += [f"--config={config}", f"--config.{args.scene_key}={scene}"]
-    return cmd + list(extra)
+    # the ScanNet benchmark files are named by the scene (a later flag in extra wins)
+    return cmd + [f"--config.export.scannet_scene={scene}", *extra]
 
 
 def subprocess_runner(cmd: list[str], log: Path) -> int:

@@ -71,6 +71,7 @@ def test_scene_goes_to_the_config_argument_or_the_scene_key(tmp_path):
                       "--workdir-root", str(tmp_path / "b")], runner=run) == 0
     cmd = run.calls[1][1]
     assert f"--config={REPO / 'configs/smoke.py'}" in cmd and "--config.seed=1" in cmd
+    assert "--config.export.scannet_scene=1" in cmd
     with pytest.raises(SystemExit, match="without ':arg'"):
         many.main(["--config", "configs/scannet.py:x", "--scenes", "a"], runner=run)
     with pytest.raises(SystemExit, match="unknown arguments"):
