@@ -1,4 +1,5 @@
-"""association stage of panrecon_jax (see DESIGN.md section 5): NumPy and SciPy only, no jax.
+"""association stage of panrecon_jax (docs/data_flow.md, docs/method.md): NumPy and SciPy
+only, no jax.
 
 associate(mesh, K, c2w, depth, labels, classes, config.association) -> AssociationResult;
 save_association / load_association for the workdir.

@@ -1,4 +1,4 @@
-"""The association stage's files in the run's workdir (DESIGN section 8), written atomically.
+"""The association stage's files in the run's workdir (docs/workdir.md), written atomically.
 
 workdir/association/
   vertices.npz      vertex_instance, vertex_class [V], instance_class [N + 1], vertices, faces

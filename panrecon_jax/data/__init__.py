@@ -1,1 +1,1 @@
-"""data stage of panrecon_jax (see DESIGN.md section 2)."""
+"""data stage of panrecon_jax (docs/conventions.md)."""

@@ -1,4 +1,4 @@
-"""NumPy camera math shared by every stage (DESIGN section 3).
+"""NumPy camera math shared by every stage (docs/conventions.md).
 
 Conventions: OpenCV camera axes (x right, y down, z forward); `c2w` float [4, 4] maps
 camera to world; `K` float [3, 3]; pixel (u, v) = (column, row) and integer coordinates are

@@ -1,4 +1,4 @@
-"""Procedural scenes with ground truth: the entry point every user runs first (DESIGN 9).
+"""Procedural scenes with ground truth: the entry point every user runs first (docs/data_flow.md).
 
 `make_synthetic_scene(config)` reads config.data.source ("synthetic_room" |
 "synthetic_street"), config.data.synthetic.* and config.seed, and returns a `Scene` with

@@ -1,1 +1,1 @@
-"""evaluation stage of panrecon_jax (see DESIGN.md section 2)."""
+"""evaluation stage of panrecon_jax (docs/data_flow.md, metrics in docs/method.md)."""

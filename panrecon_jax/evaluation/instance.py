@@ -1,4 +1,4 @@
-"""Instance coverage mCov and mWCov (DESIGN section 7).
+"""Instance coverage mCov and mWCov (docs/method.md, Evaluation).
 
 For every GT instance (id > 0), the IoU with the predicted instance (id > 0) of largest
 intersection; mCov is their mean, mWCov the mean weighted by GT area. Works on 2D stacks

@@ -1,4 +1,4 @@
-"""Scene-level panoptic quality PQ^s, SQ, RQ (Panoptic Lifting; DESIGN section 7).
+"""Scene-level panoptic quality PQ^s, SQ, RQ (Panoptic Lifting; docs/method.md, Evaluation).
 
 Inputs are label stacks of all test frames of a scene (any shape, e.g. [N, H, W]); they
 are concatenated, so a segment is a (class, id) pair across the whole scene. Stuff classes

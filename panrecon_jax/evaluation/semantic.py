@@ -1,4 +1,4 @@
-"""Semantic segmentation metrics: confusion matrix, mIoU and mAcc (DESIGN section 7).
+"""Semantic segmentation metrics: confusion matrix, mIoU and mAcc (docs/method.md, Evaluation).
 
 Label convention: id 0 is void/unknown, classes are 1..C. Ground-truth void pixels are
 kept in row 0 of the confusion matrix but never scored; a prediction of 0 on a labelled

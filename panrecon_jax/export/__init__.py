@@ -1,1 +1,1 @@
-"""export stage of panrecon_jax (see DESIGN.md section 2)."""
+"""export stage of panrecon_jax (docs/data_flow.md, files in docs/workdir.md)."""

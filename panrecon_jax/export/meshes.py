@@ -1,6 +1,6 @@
 """Labelled meshes and point clouds in standard formats (PLY, GLB; trimesh and plyfile do the I/O).
 
-Everything is written in the input's world frame, metres (DESIGN section 3), atomically.
+Everything is written in the input's world frame, metres (docs/conventions.md), atomically.
 The labelled PLY vertex element has exactly `x y z` (float32), `red green blue` (uint8) and
 `semantic instance panoptic` (int32, panoptic = semantic * 1000 + instance); faces are
 `vertex_indices` lists (uchar count, int32 indices). Stuff and void vertices are written with

@@ -1,6 +1,6 @@
 """Colours for labels and depth, one place, so meshes, renders and figures look the same.
 
-Conventions (DESIGN section 3): semantic id 0 = void (black), 1..C = registry classes in
+Conventions (docs/conventions.md): semantic id 0 = void (black), 1..C = registry classes in
 order; instance id 0 = none (black), global ids 1..N; stuff classes carry no instance.
 
 Panoptic colouring: a stuff pixel (or a thing pixel without an instance) gets its class
@@ -17,14 +17,14 @@ import numpy as np
 from panrecon_jax.data.classes import ClassRegistry, instance_palette
 
 PANOPTIC_TINT = 0.35  # share of the class colour in a thing instance's colour (ours)
-PANOPTIC_DIVISOR = 1000  # panoptic = semantic * 1000 + instance (DESIGN section 3)
+PANOPTIC_DIVISOR = 1000  # panoptic = semantic * 1000 + instance (docs/conventions.md)
 
 
 def check_labels(semantic: np.ndarray, instance: np.ndarray, classes: ClassRegistry,
                  *, what: str = "labels") -> tuple[np.ndarray, np.ndarray]:
     """Validate id arrays of one shape; return int64 copies with stuff and void instances set to 0.
 
-    semantic, instance: integer [...] ids. Stuff has no instances (DESIGN section 3), so an id
+    semantic, instance: integer [...] ids. Stuff has no instances (docs/conventions.md), so an id
     on a stuff or void element is dropped rather than written into the panoptic id.
     """
     semantic = np.asarray(semantic)

@@ -4,7 +4,7 @@ A render function has the signature `render_fn(K [3, 3], c2w [4, 4], height, wid
 with 'rgb' float [H, W, 3] in [0, 1], 'depth' float [H, W] metres (z-depth, 0 = none),
 'semantic' int [H, W], 'instance' int [H, W]; poses are OpenCV camera-to-world.
 
-Files per view in the renders folder (DESIGN section 8):
+Files per view in the renders folder (docs/workdir.md):
   <view>_rgb.png, <view>_depth.png, <view>_semantic.png, <view>_instance.png,
   <view>_panoptic.png               uint8 RGB, colour-mapped for looking at (palettes.py);
   <view>_semantic_id.png, <view>_instance_id.png, <view>_panoptic_id.png

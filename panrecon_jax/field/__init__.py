@@ -1,1 +1,1 @@
-"""field stage of panrecon_jax (see DESIGN.md section 2)."""
+"""field stage of panrecon_jax (docs/data_flow.md, defaults in docs/method.md)."""

@@ -1,1 +1,1 @@
-"""geometry stage of panrecon_jax (see DESIGN.md section 2)."""
+"""geometry stage of panrecon_jax (docs/data_flow.md)."""

@@ -1,6 +1,6 @@
 """SDF on a regular grid, coarse to fine, in fixed-size chunks (one compiled shape).
 
-Conventions: the grid lives in normalised coordinates x_n (DESIGN section 3); point
+Conventions: the grid lives in normalised coordinates x_n (docs/conventions.md); point
 (i, j, k) sits at `origin + (i, j, k) * voxel`; arrays are indexed [i, j, k] = [x, y, z].
 Cells are grouped in cubic blocks of `block` (even) cells. The SDF is first evaluated at
 the block centres (the coarse grid); a block is refined (all its (block + 1)^3 points

@@ -1,7 +1,7 @@
 """Mesh extraction from an SDF: coarse-to-fine grid, marching cubes, clean-up, PLY with labels.
 
 Meshes leave this module in WORLD coordinates (metres, the input's frame); the SDF is
-queried in normalised coordinates (DESIGN section 3). Vertex normals are the normalised
+queried in normalised coordinates (docs/conventions.md). Vertex normals are the normalised
 SDF gradient at the vertex, so they point outward (towards increasing SDF).
 """
 

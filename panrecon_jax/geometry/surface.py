@@ -1,7 +1,7 @@
 """Ray-surface intersection of an SDF: sphere tracing to a bracket, then an optimistix root.
 
 Axis convention: rays along the leading axis; `origins`, `dirs` float [R, 3] in the SDF's
-coordinates (normalised, DESIGN section 3); `t` is the ray parameter, x = o + t d, so with
+coordinates (normalised, docs/conventions.md); `t` is the ray parameter, x = o + t d, so with
 unnormalised z = 1 camera directions t is z-depth. The march takes a fixed number of steps
 of max(step_scale |sdf| / |d|, min_step) and keeps the first sign change; bisection
 (optimistix.root_find) then refines t inside that bracket. Everything is jittable and

@@ -1,4 +1,4 @@
-"""perception stage of panrecon_jax (see DESIGN.md section 6).
+"""perception stage of panrecon_jax (docs/data_flow.md; the stand-ins in docs/method.md).
 
 labels (FrameLabels contract), label_prep (detections -> labels), simulated_masks /
 simulated_features (ground truth + noise), precomputed (external files, the on-disk

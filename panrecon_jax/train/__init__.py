@@ -1,1 +1,1 @@
-"""train stage of panrecon_jax (see DESIGN.md section 2)."""
+"""train stage of panrecon_jax (docs/data_flow.md, resume in docs/stages.md)."""
