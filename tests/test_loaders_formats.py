@@ -1,8 +1,9 @@
 """Loaders for the layouts scans are published in: 3DMatch / 7-Scenes sequences, TUM RGB-D,
 nerfstudio transforms.json, Replica as NICE-SLAM ships it.
 
-Each test writes one tiny synthetic room in a layout, from the published format description
-(not from the loader's code), and checks that the loader gives the same world points as
+Each test writes one tiny synthetic room in a layout with the writers of
+experiments/make_format_examples.py (from the published format descriptions, not from the
+loaders' code), and checks that the loader gives the same world points as
 the flat 7-Scenes loader on the same frames: poses, camera axes, depth units and K all right.
 """
 
@@ -11,33 +12,25 @@ from __future__ import annotations
 import json
 import shutil
 
-import cv2
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
+from experiments.make_format_examples import (H, N, TUM_T0, W, write_flat_room,
+                                              write_nerfstudio, write_replica_nice,
+                                              write_sequences, write_tum)
 from panrecon_jax.config import load_config
 from panrecon_jax.data import camera
 from panrecon_jax.data.load import load_scene
 from panrecon_jax.data.nerfstudio import load_nerfstudio
 from panrecon_jax.data.replica import load_replica, load_replica_nice
-from panrecon_jax.data.sevenscenes import load_sevenscenes, save_sevenscenes
-from panrecon_jax.data.synthetic import make_room
+from panrecon_jax.data.sevenscenes import load_sevenscenes
 from panrecon_jax.data.tum import CAMERAS, ROS_DEFAULT, load_tum
-from panrecon_jax.workdir import write_png
-
-N, H, W = 4, 24, 32
 
 
 @pytest.fixture(scope="module")
 def flat(tmp_path_factory):
     """(folder, Scene) of a tiny room written and re-read in the flat 7-Scenes layout."""
-    config = load_config("configs/smoke.py", {"data.synthetic.num_frames": N,
-                                              "data.synthetic.height": H,
-                                              "data.synthetic.width": W})
-    folder = save_sevenscenes(make_room(config.data.synthetic, seed=0),
-                              tmp_path_factory.mktemp("flat"))
-    return folder, load_sevenscenes(folder)
+    return write_flat_room(tmp_path_factory.mktemp("flat") / "room")
 
 
 def world_points(scene, i):
@@ -58,26 +51,10 @@ def fx_fy_cx_cy(K):
     return (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
 
 
-def mat_rows(mats):
-    return "".join(" ".join(f"{v:.17g}" for v in m.ravel()) + "\n" for m in mats)
-
-
 # ---- 3DMatch / 7-Scenes as published ----------------------------------------------------------
-def make_sequences(flat_folder, dest):
-    """dest/seq-01 (frames 0, 1) and dest/seq-02 (2, 3), camera-intrinsics.txt in dest only."""
-    for seq, frames in (("seq-01", (0, 1)), ("seq-02", (2, 3))):
-        (dest / seq).mkdir(parents=True)
-        for i in frames:
-            for f in flat_folder.glob(f"frame-{i:06d}.*"):
-                shutil.copy(f, dest / seq / f.name)
-    shutil.copy(flat_folder / "camera-intrinsics.txt", dest)
-    shutil.copy(flat_folder / "classes.json", dest)
-    return dest
-
-
 def test_3dmatch_scene_folder_loads_every_sequence_with_the_intrinsics_above(flat, tmp_path):
     folder, ref = flat
-    scene = load_sevenscenes(make_sequences(folder, tmp_path / "kitchen"))
+    scene = load_sevenscenes(write_sequences(folder, tmp_path / "kitchen"))
     assert scene.names == ["seq-01_frame-000000", "seq-01_frame-000001",
                            "seq-02_frame-000002", "seq-02_frame-000003"]
     assert_same_points(scene, ref)
@@ -92,7 +69,7 @@ def test_3dmatch_scene_folder_loads_every_sequence_with_the_intrinsics_above(fla
 
 def test_7scenes_without_intrinsics_uses_the_kinect_defaults_with_a_warning(flat, tmp_path):
     folder, ref = flat
-    scene_dir = make_sequences(folder, tmp_path / "chess")
+    scene_dir = write_sequences(folder, tmp_path / "chess")
     (scene_dir / "camera-intrinsics.txt").unlink()
     with pytest.warns(UserWarning, match=r"fx = fy = 585, cx = 320, cy = 240"):
         scene = load_sevenscenes(scene_dir)
@@ -131,38 +108,12 @@ def test_data_intrinsics_replaces_any_loaders_K(flat):
 
 
 # ---- TUM RGB-D ------------------------------------------------------------------------------
-def make_tum(ref, folder):
-    """A TUM sequence of `ref`: depth at t_i, rgb 7 ms later, a decoy pose 9 ms after t_i."""
-    (folder / "rgb").mkdir(parents=True)
-    (folder / "depth").mkdir()
-    header = "# {}\n# file: 'rgbd_dataset_freiburg1_xyz.bag'\n# timestamp filename\n"
-    rgb_lines, depth_lines, gt = [header.format("color images")], [header.format("depth")], []
-    decoy = Rotation.from_euler("z", 20, degrees=True).as_matrix()
-    for i in range(ref.num_frames):
-        t = 1305031102.0 + 0.1 * i
-        stamp = f"{t + 0.007:.6f}"
-        cv2.imwrite(str(folder / "rgb" / f"{stamp}.png"), ref.rgb[i][..., ::-1])
-        write_png(folder / "depth" / f"{t:.6f}.png",
-                  np.rint(ref.depth[i] * 5000).astype(np.uint16))
-        rgb_lines.append(f"{stamp} rgb/{stamp}.png\n")
-        depth_lines.append(f"{t:.6f} depth/{t:.6f}.png\n")
-        for dt, R in ((0.0, ref.c2w[i, :3, :3]), (0.009, decoy), (-0.05, decoy)):
-            q = Rotation.from_matrix(R).as_quat()  # x y z w, as TUM writes them
-            gt.append(f"{t + dt:.4f} " + " ".join(f"{v:.9f}" for v in ref.c2w[i, :3, 3]) + " "
-                      + " ".join(f"{v:.9f}" for v in q) + "\n")
-    rgb_lines.append(f"{t + 0.5:.6f} rgb/late.png\n")  # no depth within 0.02 s
-    (folder / "rgb.txt").write_text("".join(rgb_lines))
-    (folder / "depth.txt").write_text("".join(depth_lines))
-    (folder / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(gt))
-    return folder
-
-
 def test_tum_associates_by_timestamp_and_matches_the_7scenes_points(flat, tmp_path):
     _, ref = flat
-    folder = make_tum(ref, tmp_path / "rgbd_dataset_freiburg1_room")
+    folder = write_tum(ref, tmp_path / "rgbd_dataset_freiburg1_room")
     with pytest.warns(UserWarning, match="1 of 5 colour frames"):
         scene = load_tum(folder, intrinsics=fx_fy_cx_cy(ref.K[0]))
-    assert scene.names == [f"{1305031102.0 + 0.1 * i + 0.007:.6f}" for i in range(N)]
+    assert scene.names == [f"{TUM_T0 + 0.1 * i + 0.007:.6f}" for i in range(N)]
     assert_same_points(scene, ref)
     np.testing.assert_array_equal(scene.rgb[1], ref.rgb[1])
     with pytest.warns(UserWarning, match="colour frames"):  # rgb 7 ms after depth: kept
@@ -174,11 +125,11 @@ def test_tum_associates_by_timestamp_and_matches_the_7scenes_points(flat, tmp_pa
 def test_tum_intrinsics_follow_the_sequence_name(flat, tmp_path):
     _, ref = flat
     for cam in ("1", "2", "3"):
-        folder = make_tum(ref, tmp_path / f"rgbd_dataset_freiburg{cam}_desk")
+        folder = write_tum(ref, tmp_path / f"rgbd_dataset_freiburg{cam}_desk")
         with pytest.warns(UserWarning, match="colour frames"):
             scene = load_tum(folder)
         assert fx_fy_cx_cy(scene.K[0]) == CAMERAS[cam]
-    folder = make_tum(ref, tmp_path / "my_kinect")
+    folder = write_tum(ref, tmp_path / "my_kinect")
     with pytest.warns(UserWarning, match="ROS default"):
         scene = load_tum(folder, depth_scale=5000.0)
     assert fx_fy_cx_cy(scene.K[0]) == ROS_DEFAULT
@@ -186,7 +137,7 @@ def test_tum_intrinsics_follow_the_sequence_name(flat, tmp_path):
 
 def test_tum_config_and_bad_lines_name_the_file(flat, tmp_path):
     _, ref = flat
-    folder = make_tum(ref, tmp_path / "rgbd_dataset_freiburg2_x")
+    folder = write_tum(ref, tmp_path / "rgbd_dataset_freiburg2_x")
     config = load_config(f"configs/tum.py:{folder}",
                          {"data.intrinsics": tuple(map(float, fx_fy_cx_cy(ref.K[0])))})
     with pytest.warns(UserWarning, match="colour frames"):
@@ -202,42 +153,10 @@ def test_tum_config_and_bad_lines_name_the_file(flat, tmp_path):
 
 
 # ---- nerfstudio -----------------------------------------------------------------------------
-def make_nerfstudio(ref, folder, *, npy=False):
-    """transforms.json of `ref` with colour at 2x the depth size, frames listed out of order."""
-    (folder / "images").mkdir(parents=True)
-    (folder / "depth").mkdir()
-    K = ref.K[0]
-    glob = {"fl_x": 2 * K[0, 0], "fl_y": 2 * K[1, 1], "cx": 2 * K[0, 2] + 0.5,
-            "cy": 2 * K[1, 2] + 0.5, "w": 2 * W, "h": 2 * H}
-    flip = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL (its own inverse)
-    frames = []
-    for i in reversed(range(ref.num_frames)):
-        rgb = cv2.resize(ref.rgb[i], (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST)
-        write_png(folder / "images" / f"frame_{i + 1:05d}.png", rgb)
-        frame = {"file_path": f"images/frame_{i + 1:05d}.png",
-                 "transform_matrix": (ref.c2w[i] @ flip).tolist()}
-        if npy:
-            np.save(folder / "depth" / f"frame_{i + 1:05d}.npy", ref.depth[i] * 100.0)
-            frame["depth_file_path"] = f"depth/frame_{i + 1:05d}.npy"
-            frame.update(glob)  # per-frame intrinsics
-        else:
-            write_png(folder / "depth" / f"frame_{i + 1:05d}.png",
-                      np.rint(ref.depth[i] * 1000).astype(np.uint16))
-            frame["depth_file_path"] = f"depth/frame_{i + 1:05d}.png"
-        frames.append(frame)
-    meta = {"camera_model": "OPENCV", "frames": frames}
-    if npy:
-        meta["depth_unit_scale_factor"] = 0.01  # centimetres
-    else:
-        meta.update(glob)  # no depth_unit_scale_factor: nerfstudio's default 1e-3
-    (folder / "transforms.json").write_text(json.dumps(meta))
-    return folder
-
-
 @pytest.mark.parametrize("npy", [False, True])
 def test_nerfstudio_converts_opengl_poses_and_scales_K_to_the_depth(flat, tmp_path, npy):
     _, ref = flat
-    folder = make_nerfstudio(ref, tmp_path / "scan", npy=npy)
+    folder = write_nerfstudio(ref, tmp_path / "scan", npy=npy)
     scene = load_nerfstudio(folder)
     assert scene.names == [f"frame_{i + 1:05d}" for i in range(N)]
     np.testing.assert_allclose(scene.K[0], ref.K[0], atol=1e-9)
@@ -248,7 +167,7 @@ def test_nerfstudio_converts_opengl_poses_and_scales_K_to_the_depth(flat, tmp_pa
 
 def test_nerfstudio_config_and_errors(flat, tmp_path):
     _, ref = flat
-    folder = make_nerfstudio(ref, tmp_path / "scan")
+    folder = write_nerfstudio(ref, tmp_path / "scan")
     assert_same_points(load_scene(load_config(f"configs/nerfstudio.py:{folder}")), ref)
     meta = json.loads((folder / "transforms.json").read_text())
     del meta["frames"][1]["depth_file_path"]
@@ -263,25 +182,9 @@ def test_nerfstudio_config_and_errors(flat, tmp_path):
 
 
 # ---- Replica, NICE-SLAM layout --------------------------------------------------------------
-def make_replica_nice(ref, root):
-    """root/Replica/room0/{results/, traj.txt} and root/Replica/cam_params.json."""
-    folder = root / "Replica" / "room0"
-    (folder / "results").mkdir(parents=True)
-    K = ref.K[0]
-    cam = {"camera": {"w": W, "h": H, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2],
-                      "cy": K[1, 2], "scale": 6553.5}}
-    (root / "Replica" / "cam_params.json").write_text(json.dumps(cam))
-    for i in range(ref.num_frames):
-        cv2.imwrite(str(folder / "results" / f"frame{i:06d}.jpg"), ref.rgb[i][..., ::-1])
-        write_png(folder / "results" / f"depth{i:06d}.png",
-                  np.rint(ref.depth[i] * 6553.5).astype(np.uint16))
-    (folder / "traj.txt").write_text(mat_rows(ref.c2w))
-    return folder
-
-
 def test_replica_nice_layout_by_name_and_auto_detected(flat, tmp_path):
     _, ref = flat
-    folder = make_replica_nice(ref, tmp_path)
+    folder = write_replica_nice(ref, tmp_path)
     scene = load_replica_nice(folder)
     assert scene.names == [f"frame{i:06d}" for i in range(N)]
     assert_same_points(scene, ref)
