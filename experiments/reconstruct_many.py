@@ -131,31 +131,38 @@ def aggregate(root: Path, scenes: Sequence[str], status: dict[str, str]) -> dict
         metrics = read_json(path) if path.is_file() else {}
         rows[scene] = {k: v for k, v in metrics.items()
                        if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        keys += [k for k in rows[scene] if k not in keys]
+        timings = root / scene / "eval" / "timings.json"
+        if rows[scene] and timings.is_file() and "total" in read_json(timings):
+            rows[scene]["seconds"] = float(read_json(timings)["total"])  # all stages of the run
+        keys += [k for k in rows[scene] if k not in keys and k != "seconds"]
+    keys += ["seconds"] if any("seconds" in r for r in rows.values()) else []
     mean = {}
     for k in keys:
         vals = [rows[s][k] for s in scenes if k in rows[s] and math.isfinite(rows[s][k])]
         if vals:
             mean[k] = sum(vals) / len(vals)
-    summary = {"scenes": {s: {"status": status.get(s, "pending"), "metrics": rows[s]}
+    summary = {"scenes": {s: {"status": status.get(s, "not done"), "metrics": rows[s]}
                           for s in scenes},
                "mean": mean, "mean_over": sum(1 for s in scenes if rows[s]),
                "failed": [s for s in scenes if status.get(s) == "failed"]}
     write_json(root / "summary.json", summary)
     header = "| scene | status | " + " | ".join(keys) + " |\n|---|---|" + "---|" * len(keys)
-    lines = [f"| {s} | {status.get(s, 'pending')} | "
+    lines = [f"| {s} | {status.get(s, 'not done')} | "
              + " | ".join(_fmt(rows[s].get(k)) for k in keys) + " |" for s in scenes]
     lines.append(f"| **mean** ({summary['mean_over']} scenes) | | "
                  + " | ".join(_fmt(mean.get(k)) for k in keys) + " |")
     write_bytes(root / "summary.md", (
         f"# {len(scenes)} scenes\n\nValues of each scene's eval/metrics.json (units as "
-        "there: percent, cm, F-score a fraction); the mean is over the scenes that have the "
-        "key.\n\n" + header + "\n" + "\n".join(lines) + "\n").encode())
+        "there: percent, cm, F-score a fraction) and `seconds`, the run's total of "
+        "eval/timings.json; the mean is over the scenes that have the key.\n\n" + header + "\n" + "\n".join(lines) + "\n").encode())
     return summary
 
 
 def _fmt(v) -> str:
-    return "" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
+    if v is None:
+        return ""
+    return f"{v:.3f}" if isinstance(v, float) and abs(v) < 1 else \
+        f"{v:.2f}" if isinstance(v, float) else str(v)
 
 
 def main(argv: Sequence[str] | None = None, *, runner: Runner = subprocess_runner) -> int:

@@ -36,6 +36,7 @@ class FakeRunner:
         write_json(workdir / "eval" / "metrics.json",
                    {"protocol": "panoptic_lifting", "pq_s": 50.0 + n, "miou": 60.0 + 2 * n,
                     **({"chamfer_l1_cm": 2.0} if n == 1 else {})})
+        write_json(workdir / "eval" / "timings.json", {"stage1": 5.0, "total": 10.0 + n})
         write_json(workdir / "eval" / "stage.json", {"seconds": 1.0})
         return 0
 
@@ -94,9 +95,9 @@ def test_failure_does_not_stop_the_others_and_a_rerun_resumes(tmp_path, capsys):
     assert summary["scenes"]["s2"]["metrics"]["miou"] == 64.0
     assert "protocol" not in summary["scenes"]["s0"]["metrics"]  # numbers only
     table = (root / "summary.md").read_text()
-    assert "| s1 | done | 51.00 | 62.00 | 2.00 |" in table
-    assert "| bad | failed |  |  |  |" in table
-    assert "| **mean** (3 scenes) | | 51.00 | 62.00 | 2.00 |" in table
+    assert "| s1 | done | 51.00 | 62.00 | 2.00 | 11.00 |" in table
+    assert "| bad | failed |  |  |  |  |" in table
+    assert "| **mean** (3 scenes) | | 51.00 | 62.00 | 2.00 | 11.00 |" in table
     # re-run: finished scenes are skipped by their eval marker, the failed one runs again
     run2 = FakeRunner()
     assert many.main(args, runner=run2) == 1
@@ -111,7 +112,7 @@ def test_shards_share_one_root_and_the_summary_covers_all_done_scenes(tmp_path):
     run = FakeRunner()
     assert many.main(base + ["--shard", "1/2"], runner=run) == 0
     assert [s for s, _ in run.calls] == ["s1"]
-    assert read_json(root / "summary.json")["scenes"]["s0"]["status"] == "pending"
+    assert read_json(root / "summary.json")["scenes"]["s0"]["status"] == "not done"
     assert many.main(base + ["--shard", "0/2"], runner=run) == 0
     assert [s for s, _ in run.calls] == ["s1", "s0", "s2"]
     many.main(base + ["--aggregate-only"], runner=run)
