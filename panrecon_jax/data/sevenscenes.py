@@ -28,6 +28,7 @@ import trimesh
 from panrecon_jax.data import readers
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import LazyFrames, Scene
+from panrecon_jax.errors import UserInputError
 from panrecon_jax.workdir import read_json, write_bytes, write_json, write_png
 
 INVALID_DEPTH = 65535  # 7-Scenes marks missing Kinect depth with 65535 as well as 0
@@ -134,11 +135,17 @@ def load_sevenscenes(folder: str | Path, *, classes: ClassRegistry | None = None
     names = [n for _, _, n in entries]
     stems = [frames / _frame_name(i) for frames, i, _ in entries]
     color = [_color_path(frames, i) for frames, i, _ in entries]
-    if any(c is None for c in color):
-        raise FileNotFoundError(f"{folder}: " + _missing(
-            "frame-XXXXXX.color.jpg/.png", [n for n, c in zip(names, color) if c is None]))
-    c2w = np.stack([readers.read_matrix(f"{s}.pose.txt", (4, 4), what="pose (4x4)")
-                    for s in stems])
+    problems = [f"{folder}: " + _missing("frame-XXXXXX.color.jpg/.png",
+                                         [n for n, c in zip(names, color) if c is None])
+                ] if any(c is None for c in color) else []
+    problems += readers.files_without_depth([f for f, _ in _frame_folders(folder)])
+    try:
+        c2w = readers.read_matrices([Path(f"{s}.pose.txt") for s in stems], (4, 4),
+                                    what="pose (4x4)")
+    except UserInputError as e:
+        problems += e.problems
+    if problems:
+        raise UserInputError(problems)
     K = np.stack([seq_K[frames] for frames, _, _ in entries])
     hw = readers.image_hw(Path(f"{stems[0]}.depth.png"))
     rgb = LazyFrames(color, readers.ColorReader(*hw), (*hw, 3), np.uint8)
