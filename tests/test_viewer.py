@@ -166,3 +166,10 @@ def test_page_loads_without_errors_shows_the_mesh_and_names_the_label_under_the_
     # the colourings are really switched: semantic and instance colours differ on the mesh
     change = np.abs(shots["semantic"][:, 300:].astype(int) - shots["instance"][:, 300:]).max(-1)
     assert (change > 30).mean() > 0.1
+    # a legend click (here from the URL) highlights one instance and dims the rest
+    image, console = open_page(exe, page, tmp_path, "mode=semantic&focus=instance:3", "focus")
+    assert not console_errors(console), "\n".join(console)
+    assert any(f"focus instance 3: {int((ins == 3).sum())} vertices highlighted" in line
+               for line in console), "\n".join(console)
+    dimmed = np.abs(image[:, 300:].astype(int) - shots["semantic"][:, 300:]).max(-1) > 30
+    assert 0.05 < dimmed.mean() < 0.9  # the table and floor went dark, the chair did not
