@@ -197,3 +197,17 @@ def test_replica_nice_layout_by_name_and_auto_detected(flat, tmp_path):
     (tmp_path / "Replica" / "cam_params.json").unlink()
     with pytest.raises(FileNotFoundError, match="cam_params.json not found"):
         load_replica_nice(folder)
+
+
+def test_data_intrinsics_applies_to_scannet_and_is_refused_for_kitti(tmp_path):
+    from test_loaders import make_scannet
+
+    make_scannet(tmp_path, n=2, labels=False, bad_pose=())
+    config = load_config("configs/scannet.py:scene0000_00",
+                         {"data.path": str(tmp_path), "data.frame_stride": 1,
+                          "data.intrinsics": (31.0, 32.0, 15.0, 11.0)})
+    np.testing.assert_allclose(load_scene(config).K[1], [[31, 0, 15], [0, 32, 11], [0, 0, 1]])
+    kitti = load_config("configs/kitti360.py", {"data.path": str(tmp_path),
+                                                "data.intrinsics": (31.0, 32.0, 15.0, 11.0)})
+    with pytest.raises(ValueError, match="perspective.txt"):
+        load_scene(kitti)
