@@ -2,7 +2,7 @@
 
 Run:  python experiments/reconstruct.py --config configs/base.py
 (base.py is the synthetic room at the CPU defaults; `synthetic_room.py` names it.)
-Values marked "ours" are where the paper is silent (DESIGN section 4).
+Values marked "ours" are where the paper is silent (docs/method.md).
 """
 
 import ml_collections

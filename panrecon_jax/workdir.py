@@ -1,4 +1,4 @@
-"""Atomic file writes and readers for the run's workdir (DESIGN section 8).
+"""Atomic file writes and readers for the run's workdir (docs/workdir.md).
 
 Everything is written to a temporary name beside the target and renamed into place, so a
 run killed mid-write never leaves a half-written file that a resume would trust.
