@@ -1,6 +1,6 @@
 """Instance association and label correction: `associate` runs the graph method or the tracker.
 
-Graph method (paper, DESIGN section 5): superfaces (association/superfaces.py) -> coverage
+Graph method (paper; docs/method.md): superfaces (association/superfaces.py) -> coverage
 renders counted against every frame's masks (graph.observe) -> vote graph and clusters
 (graph.vote, graph.cluster) -> Hungarian 2D/3D matching by IoU (matching.match_masks) ->
 class vote and label rewrite (matching). 3D instances no mask matches are dropped, and ids are
@@ -138,7 +138,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     normals = np.asarray(mesh.vertex_normals, np.float64)
     edges = superfaces.mesh_edges(faces, vertices.shape[0])
     weights = superfaces.edge_weights(vertices, normals, edges)
-    cut_weight = float(config_assoc.get("mask_cut_weight", 0.0))
+    cut_weight = float(config_assoc.mask_cut_weight)
     if cut_weight > 0:
         weights = weights + cut_weight * superfaces.mask_cut_fraction(
             vertices, edges, K, c2w, depth, [lab.instance for lab in labels], tol=tol,
@@ -157,7 +157,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     votes = graph.vote(obs, overlap_threshold=float(config_assoc.overlap_threshold),
                        negative_min_labelled=float(config_assoc.negative_min_labelled),
                        outside_max_overlap=float(config_assoc.outside_max_overlap))
-    clustering = str(config_assoc.get("clustering", "components"))
+    clustering = str(config_assoc.clustering)
     if clustering not in graph.CLUSTERINGS:
         raise ValueError(f"config.association.clustering must be one of {graph.CLUSTERINGS}, "
                          f"got {clustering!r}")

@@ -1,4 +1,4 @@
-"""The export stage: everything a user opens, written into <workdir>/export/ (DESIGN section 8).
+"""The export stage: everything a user opens, written into <workdir>/export/ (docs/workdir.md).
 
     panoptic_mesh.ply         x y z red green blue semantic instance panoptic (meshes.py)
     mesh_rgb.ply, mesh_semantic.ply, mesh_instance.ply     the mesh coloured three ways
@@ -120,7 +120,7 @@ def _render_views(folder: Path, render_fn: renders.RenderFn, views: Mapping,
                                     depth_range=depth_range)
     n_path = int(export_cfg.path_frames)
     if n_path > 0:
-        path_scale = float(export_cfg.get("path_scale", 1.0))
+        path_scale = float(export_cfg.path_scale)
         k_path, h_path, w_path = renders.scaled_camera(Ks[0], h, w, path_scale)
         written.update(renders.write_path_renders(folder, render_fn, k_path, path_keys(c2w),
                                                   n_path, h_path, w_path, classes,

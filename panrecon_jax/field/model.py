@@ -95,10 +95,10 @@ class FieldSpec:
                 instance_layers=int(cfg.instance_layers), feature_dim=int(cfg.feature_dim),
                 max_instances=int(cfg.max_instances), init_s0=float(cfg.init_s0),
                 sphere_init_radius=float(cfg.sphere_init_radius),
-                sphere_inside_out=bool(cfg.get("sphere_inside_out", True)),
-                semantic_feature_grad=float(cfg.get("semantic_feature_grad", 0.0)),
-                background=str(cfg.get("background", "none")),
-                label_samples=int(cfg.get("label_samples", 0)))
+                sphere_inside_out=bool(cfg.sphere_inside_out),
+                semantic_feature_grad=float(cfg.semantic_feature_grad),
+                background=str(cfg.background),
+                label_samples=int(cfg.label_samples))
         except (AttributeError, KeyError) as e:
             raise ValueError(f"config.field is missing a key: {e}") from None
 

@@ -66,14 +66,14 @@ def sdf_init_plane(config, data: TrainData, norm) -> tuple[float, ...] | None:
     "sphere": None. "ground_plane": config.field.ground_plane (n_x, n_y, n_z, height_m in
     world metres), or the plane estimated from data's depth when that is empty.
     """
-    mode = str(config.field.get("sdf_init", "sphere"))
+    mode = str(config.field.sdf_init)
     if mode == "sphere":
         return None
     if mode != "ground_plane":
         raise ValueError(f"config.field.sdf_init must be 'sphere' or 'ground_plane', got {mode!r}")
     from panrecon_jax.data.ground import estimate_ground_plane, plane_to_normalized
 
-    plane_m = tuple(config.field.get("ground_plane", ()) or ())
+    plane_m = tuple(config.field.ground_plane)
     if not plane_m:
         plane_m = estimate_ground_plane(data.depth, data.K, data.c2w)
     return plane_to_normalized(plane_m, norm.center, norm.scale)

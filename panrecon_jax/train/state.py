@@ -53,7 +53,7 @@ def make_optimizer(train_cfg, total_steps: int, *,
     if not 0 < final <= 1:
         raise ValueError(f"config.train.lr_decay_final must be in (0, 1], got {final}")
     steps = max(int(total_steps), 1)
-    geo = float(train_cfg.get("geometry_lr_scale", 1.0))
+    geo = float(train_cfg.geometry_lr_scale)
     if not geo > 0:
         raise ValueError(f"config.train.geometry_lr_scale must be > 0, got {geo}")
     if not geometry_scale > 0:

@@ -128,7 +128,7 @@ def _optimizer(spec: StepSpec):
     train = ml_collections.ConfigDict(json.loads(spec.train_json))
     geometry_scale = 1.0
     if spec.stage == 2 and str(train.stage2_init) == "stage1":
-        geometry_scale = float(train.get("stage2_geometry_lr_scale", 1.0))
+        geometry_scale = float(train.stage2_geometry_lr_scale)
     return make_optimizer(train, spec.total_steps, geometry_scale=geometry_scale)
 
 
