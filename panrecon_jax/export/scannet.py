@@ -102,9 +102,16 @@ def _lines(values: np.ndarray) -> str:
     return "\n".join(map(str, np.asarray(values).tolist())) + "\n"
 
 
-def write_text(path: Path, text: str) -> Path:
+def _mask_lines(mask: np.ndarray) -> bytes:
+    """b'0\\n1\\n...' of a bool mask [V], built as bytes (masks are many and long)."""
+    out = np.full(2 * len(mask), ord("\n"), np.uint8)
+    out[0::2] = ord("0") + np.asarray(mask, np.uint8)
+    return out.tobytes()
+
+
+def write_text(path: Path, text: str | bytes) -> Path:
     """Write a text file atomically; returns its path."""
-    write_bytes(path, text.encode("utf-8"))
+    write_bytes(path, text if isinstance(text, bytes) else text.encode("utf-8"))
     return path
 
 
@@ -145,7 +152,7 @@ def write_scannet(folder: str | os.PathLike, scene: str, vertices: np.ndarray,
             skipped.append(int(k))
             continue
         name = f"pred_mask/{scene}_{int(k):03d}.txt"
-        files.append(write_text(folder / "instance" / name, _lines(mask.astype(np.uint8))))
+        files.append(write_text(folder / "instance" / name, _mask_lines(mask)))
         lines.append(f"{name} {int(table[cls])} {float(conf[k]):.4f}")
     files.append(write_text(folder / "instance" / f"{scene}.txt",
                             "".join(line + "\n" for line in lines)))
