@@ -1,7 +1,7 @@
 """The synthetic street (KITTI-360-like): ~100 m drive, road/sidewalk/building/vegetation stuff.
 
 Run:  python experiments/reconstruct.py --config configs/synthetic_street.py
-      (add --config.data.synthetic.street_depth=lidar for sparse LiDAR-like depth)
+      (depth is sparse LiDAR-like by default; --config.data.synthetic.street_depth=dense for dense)
 """
 
 import pathlib
