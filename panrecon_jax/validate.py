@@ -1,8 +1,8 @@
 """Every input of a run checked before its first training step (docs/stages.md).
 
 `pipeline.checked_run` calls `config_problems` (no file is read) and then, when some stage
-will run, `input_problems`: the scene loads, every frame file is sound, the split leaves frames to train
-and test on, and the perception inputs (precomputed masks and features, model files) exist and
+will run, `input_problems`: the scene loads, every frame file is sound, the split leaves
+frames to train and test on, and the perception inputs (precomputed masks and features, model files) exist and
 fit the frames and the prompt list. Stage 1 needs no labels but runs first, so the masks are
 checked here, not after 10 minutes of training. Every problem found goes into one
 `UserInputError`, one line each, naming the file or config key and what was expected.
@@ -244,9 +244,8 @@ def _perception_problems(run, train_scene, problems: Problems) -> None:
                      f"ground-truth labels, and scene {train_scene.name!r} has none; use "
                      f"'precomputed' or 'onnx'")
     onnx = p.onnx
-    models = ([("groundingdino", onnx.groundingdino), ("vocab", onnx.vocab),
-               ("sam_encoder", onnx.sam_encoder), ("sam_decoder", onnx.sam_decoder)]
-              if masks == "onnx" else []) + ([("dinov2", onnx.dinov2)] if features == "onnx" else [])
+    models = [(k, onnx[k]) for k in ("groundingdino", "vocab", "sam_encoder", "sam_decoder")
+              if masks == "onnx"] + [("dinov2", onnx.dinov2)] * (features == "onnx")
     for key, path in models:
         if not path or not Path(path).is_file():
             problems.add(f"config.perception.onnx.{key}={path!r}: model file not found")

@@ -144,9 +144,9 @@ def problems_in(source: str, where: str, paths: set[tuple], groups: set[tuple]) 
         else:
             ok = root + names in paths
         if not ok:
-            out.append(f"{where}:{line}: reads config key {'.'.join(names)!r} "
-                       f"({'under an unknown group' if root is None else 'config.' + '.'.join(root + names)}),"
-                       " which configs/base.py lacks")
+            full = "under an unknown group" if root is None else "config." + ".".join(root + names)
+            out.append(f"{where}:{line}: reads config key {'.'.join(names)!r} ({full}), which "
+                       "configs/base.py lacks")
     return out
 
 

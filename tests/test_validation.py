@@ -312,7 +312,8 @@ def test_a_stale_lock_is_taken_over_with_a_warning_and_released_on_exit(tmp_path
 
 # ---- the main job -----------------------------------------------------------------------
 def test_reconstruct_prints_error_lines_without_a_traceback(tmp_path):
-    cmd = [sys.executable, f"{REPO}/experiments/reconstruct.py", f"--config={REPO}/configs/smoke.py",
+    cmd = [sys.executable, f"{REPO}/experiments/reconstruct.py",
+           f"--config={REPO}/configs/smoke.py",
            f"--workdir={tmp_path / 'run'}", "--config.perception.masks.backend=sam",
            "--config.data.classes=('chair|chair|thing|red',)"]
     env = dict(os.environ, PANRECON_SYSTEM_MALLOC="1", JAX_PLATFORMS="cpu")

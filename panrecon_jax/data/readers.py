@@ -146,8 +146,9 @@ def files_without_depth(folders: Sequence[Path]) -> list[str]:
         depth = numbered_files(folder, r"frame-(\d+)\.depth\.png")
         lacking = [f"frame-{i:06d}" for i in others if i not in depth]
         if lacking:
+            more = " ..." if len(lacking) > 10 else ""
             out.append(f"{folder}: {len(lacking)} frames have a colour or pose file but no "
-                       f"frame-XXXXXX.depth.png: {lacking[:10]}" + (" ..." if len(lacking) > 10 else ""))
+                       f"frame-XXXXXX.depth.png: {lacking[:10]}{more}")
     return out
 
 
@@ -188,7 +189,8 @@ def _jpeg_header(data: bytes) -> tuple[int, int, int, int] | None:
         length = int.from_bytes(data[pos + 2:pos + 4], "big")
         if marker in _JPEG_SOF and pos + 10 <= len(data):
             bits = data[pos + 4]
-            h, w = int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+            h = int.from_bytes(data[pos + 5:pos + 7], "big")
+            w = int.from_bytes(data[pos + 7:pos + 9], "big")
             return h, w, data[pos + 9], bits
         pos += 2 + length
     return None
@@ -246,9 +248,8 @@ class ColorReader:
 
     def header_problem(self, h: ImageHeader) -> str | None:
         """Why this colour file cannot be read onto the depth frames, None if it can."""
-        if h.bit_depth != 8 or h.channels not in (1, 3, 4):
-            return (f"colour must be an 8-bit RGB (or grey) image, got {h.channels} channels "
-                    f"of {h.bit_depth} bits")
+        if h.channels not in (1, 2, 3, 4):  # OpenCV reads any of these as RGB
+            return f"colour must be an RGB or grey image, got {h.channels} channels"
         problem = None if self.both_intrinsics else _aspect_problem(
             h.hw, (self.height, self.width), "colour")
         return problem and (problem + "; register the colour to the depth camera first (only "
