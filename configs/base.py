@@ -44,6 +44,7 @@ def get_config() -> ml_collections.ConfigDict:
     s.street_length_m = 100.0
     s.street_depth = "lidar"  # lidar (sparse, like projected Velodyne) | dense
     s.mesh_subdivisions = 2
+    s.offpath_frames = 12  # held-out views off the training path (Scene.offpath; 0 = none)
     # Simulated sensor (panrecon_jax/data/sensor.py): realistic | clean. realistic: the method
     # gets noisy depth / RGB and drifted poses; exact ones go to Scene.gt_depth / gt_c2w
     # (evaluation only). Values are ours unless a source is named.
@@ -191,6 +192,8 @@ def get_config() -> ml_collections.ConfigDict:
     t.stage2_geometry_lr_scale = 0.1
     t.log_every = 50
     t.ckpt_every = 500
+    t.ckpt_every_s = 120.0  # also checkpoint after this many seconds (a kill loses at most this; 0 = steps only)
+    t.debug_nan_at_step = -1  # testing hook: the loss of this step is NaN (-1 = off)
     t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)
     t.devices = 1  # data-parallel devices: 1 = one, 0 = all local, n = the first n (rays sharded; train/parallel.py)
 

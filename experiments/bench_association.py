@@ -28,7 +28,7 @@ from panrecon_jax.config import load_config  # noqa: E402
 from panrecon_jax.data import primitives as prim  # noqa: E402
 from panrecon_jax.data import raycast  # noqa: E402
 from panrecon_jax.data.classes import ClassRegistry  # noqa: E402
-from panrecon_jax.data.synthetic_room import ROOM_CLASSES, room_parts, room_trajectory  # noqa: E402
+from panrecon_jax.data.synthetic_room import ROOM_CLASSES, room_layout, room_trajectory  # noqa: E402
 from panrecon_jax.perception.labels import FrameLabels  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "base.py"
@@ -84,7 +84,8 @@ def build_inputs(num_vertices: int, num_frames: int, height: int, width: int, *,
     noise so its normals are as rough as a reconstructed mesh's (many small superfaces)."""
     rng = np.random.default_rng(seed)
     classes = ClassRegistry.from_specs(ROOM_CLASSES)
-    parts = prim.PartSet.pack(room_parts(classes, rng))
+    layout = room_layout(classes, rng)
+    parts = prim.PartSet.pack(layout.parts)
     lo, hi = 0.01, 0.2  # bisect the edge length for the vertex count (count ~ 1 / edge^2)
     for _ in range(12):
         edge = np.sqrt(lo * hi)
@@ -93,7 +94,7 @@ def build_inputs(num_vertices: int, num_frames: int, height: int, width: int, *,
         if abs(len(mesh.vertices) - num_vertices) < 0.05 * num_vertices:
             break
     mesh.vertices = mesh.vertices + rng.normal(0.0, noise_mm * 1e-3, mesh.vertices.shape)
-    c2w = room_trajectory(num_frames, rng)
+    c2w = room_trajectory(num_frames, layout)
     K = raycast.intrinsics_from_fov(height, width, 70.0)
     depth = np.zeros((num_frames, height, width), np.float32)
     thing = classes.thing_mask()

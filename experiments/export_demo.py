@@ -39,7 +39,8 @@ def main():
 
     t0 = time.perf_counter()
     cfg = ml_collections.ConfigDict(dict(num_frames=args.frames, height=h, width=w,
-                                         fov_deg=70.0, mesh_subdivisions=2))
+                                         fov_deg=70.0, mesh_subdivisions=2,
+                                         offpath_frames=0))
     scene = synthetic_room.make_room(cfg, seed=args.seed)
     # make_room draws the parts first from the same seed: rebuild them for the ray caster.
     parts = prim.PartSet.pack(synthetic_room.room_parts(

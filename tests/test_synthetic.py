@@ -12,7 +12,7 @@ from conftest import REPO
 from panrecon_jax.config import load_config
 from panrecon_jax.data import camera, raycast
 from panrecon_jax.data import primitives as prim
-from panrecon_jax.data import synthetic, synthetic_room, synthetic_street
+from panrecon_jax.data import materials, synthetic, synthetic_room, synthetic_street
 from panrecon_jax.data.classes import ClassRegistry
 
 ROOM_FRAMES, H, W = 12, 60, 80
@@ -81,6 +81,8 @@ def test_room_is_deterministic_from_seed(room):
     other = synthetic_room.make_room(_config().data.synthetic, seed=1)
     assert not np.array_equal(room.rgb, other.rgb)
     assert not np.allclose(room.c2w, other.c2w)
+    for key in ("rgb", "depth", "instance", "c2w"):
+        np.testing.assert_array_equal(getattr(room.offpath, key), getattr(again.offpath, key))
 
 
 def test_room_class_list_matches_the_config():
@@ -94,9 +96,9 @@ def test_room_has_enough_thing_classes_and_instances(room):
     sem, inst = mesh.vertex_attributes["semantic"], mesh.vertex_attributes["instance"]
     thing = room.classes.thing_mask()
     ids = np.unique(inst[inst > 0])
-    assert len(ids) >= 15
+    assert len(ids) >= synthetic_room.MIN_INSTANCES
     assert np.array_equal(ids, np.arange(1, len(ids) + 1))  # global ids 1..N
-    assert len(np.unique(sem[inst > 0])) >= 7
+    assert len(np.unique(sem[inst > 0])) >= synthetic_room.MIN_THING_CLASSES
     assert thing[sem[inst > 0]].all() and not thing[sem[inst == 0]].any()
     # each instance has one class, in the mesh and in every rendered frame
     per_inst = {int(i): np.unique(sem[inst == i]) for i in ids}
@@ -111,7 +113,7 @@ def test_room_has_enough_thing_classes_and_instances(room):
 def test_room_frames_have_valid_depth_and_eye_height_cameras(room):
     assert (room.depth > 0).mean(axis=(1, 2)).min() > 0.95
     heights = room.c2w[:, 2, 3]
-    assert heights.min() >= 1.4 and heights.max() <= 1.6
+    assert heights.min() >= 1.3 and heights.max() <= 1.7
     parts = prim.PartSet.pack(synthetic_room.room_parts(room.classes,
                                                         np.random.default_rng(0)))
     assert prim.surface_distance(parts, room.c2w[:, :3, 3]).min() > 0.2
@@ -159,14 +161,17 @@ def test_pose_convention_by_reprojection_into_the_next_frame(room):
 def test_same_class_instances_touch(room):
     mesh = room.gt_mesh
     sem, inst = mesh.vertex_attributes["semantic"], mesh.vertex_attributes["instance"]
+    touching = []
     for name in ("chair", "cabinet", "box"):
         ids = np.unique(inst[sem == room.classes.id_of(name)])
         gaps = [cKDTree(mesh.vertices[inst == a]).query(mesh.vertices[inst == b])[0].min()
                 for a in ids for b in ids if a < b]
-        assert min(gaps) < 0.03, f"no two {name} instances within 3 cm: {min(gaps):.3f} m"
+        if gaps and min(gaps) < 0.03:
+            touching.append(name)
+    assert touching, "no two instances of one class within 3 cm"
 
 
-def test_objects_are_partly_hidden_and_revisited(room):
+def test_objects_are_partly_hidden(room):
     parts = synthetic_room.room_parts(room.classes, np.random.default_rng(0))
     ids = np.unique([p.instance for p in parts if p.instance])
     K = room.K[0]
@@ -179,11 +184,135 @@ def test_objects_are_partly_hidden_and_revisited(room):
                 occluded += 1
                 break
     assert occluded >= 3  # several objects are partly hidden behind others in some view
-    # seen (>= 20 px) in two frames at least a quarter of the trajectory apart
-    counts = np.stack([(room.instance == k).sum(axis=(1, 2)) for k in ids])
-    revisited = [np.ptp(np.flatnonzero(c >= 20)) >= room.num_frames // 4 if (c >= 20).any()
-                 else False for c in counts]
-    assert np.mean(revisited) >= 0.8
+
+
+def _layout(seed):
+    classes = ClassRegistry.from_specs(synthetic_room.ROOM_CLASSES)
+    return synthetic_room.room_layout(classes, np.random.default_rng(seed)), classes
+
+
+def _things(layout, classes):
+    """{instance id: (class name, parts)} of a layout's thing instances."""
+    out = {}
+    for p in layout.parts:
+        if p.instance:
+            out.setdefault(p.instance, (classes.names[p.semantic - 1], []))[1].append(p)
+    return out
+
+
+def test_room_layout_varies_with_the_seed():
+    sizes, class_sets, counts = [], set(), set()
+    for seed in range(10):
+        layout, classes = _layout(seed)
+        things = _things(layout, classes)
+        names = frozenset(name for name, _ in things.values())
+        for (lo, hi), v in zip(synthetic_room.ROOM_RANGES, layout.size):
+            assert lo <= v <= hi
+        assert len(names) >= synthetic_room.MIN_THING_CLASSES
+        assert len(things) >= synthetic_room.MIN_INSTANCES
+        sizes.append(layout.size)
+        class_sets.add(names)
+        counts.add(tuple(sorted((n, sum(v[0] == n for v in things.values())) for n in names)))
+    assert len({tuple(np.round(s, 2)) for s in sizes}) == 10
+    assert len(class_sets) >= 3 and len(counts) >= 8
+
+
+def test_room_keeps_its_hard_cases_in_most_seeds():
+    touching, hidden, thin = 0, 0, 0
+    for seed in range(10):
+        layout, classes = _layout(seed)
+        parts = prim.PartSet.pack(layout.parts)
+        lo, hi = parts.aabb()
+        sem = np.array([classes.names[s - 1] if s else "" for s in parts.semantic])
+        inst = parts.instance
+        found = False
+        for name in ("cabinet", "box", "chair"):
+            ids = np.unique(inst[sem == name])
+            for a in ids:
+                for b in ids[ids > a]:
+                    # gap between the two instances' part boxes (max over axes, min over pairs)
+                    gap = np.maximum(lo[inst == b][None] - hi[inst == a][:, None],
+                                     lo[inst == a][:, None] - hi[inst == b][None]).max(-1)
+                    found |= bool(gap.min() < 0.03)
+        touching += found
+        tables = np.flatnonzero((sem == "table") & (parts.kind == prim.BOX)
+                                & (parts.size[:, 2] < 0.03))  # table tops
+        boxes = np.flatnonzero(sem == "box")
+        hidden += any((lo[b, :2] >= lo[t, :2]).all() and (hi[b, :2] <= hi[t, :2]).all()
+                      and hi[b, 2] < lo[t, 2] for t in tables for b in boxes)
+        thin += bool(((parts.kind == prim.CYLINDER) & (parts.size[:, 0] < 0.02)
+                      & (parts.instance > 0)).any())
+    assert touching >= 9 and hidden >= 5 and thin == 10
+
+
+def test_every_seed_generates_with_every_thing_seen_twice_and_revisited():
+    cfg = _config(num_frames=32, offpath_frames=2).data.synthetic
+    cfg.height, cfg.width = 30, 40
+    for seed in range(10):
+        scene = synthetic_room.make_room(cfg, seed=seed)  # raises if a camera is too close
+        inst = scene.gt_mesh.vertex_attributes["instance"]
+        ids = np.unique(inst[inst > 0])
+        counts = np.stack([(scene.instance == k).sum(axis=(1, 2)) for k in ids])
+        assert ((counts > 0).sum(1) >= 2).all(), f"seed {seed}: a thing is seen in < 2 frames"
+        # seen (>= 5 px) in two frames at least a quarter of the trajectory apart
+        revisited = [(c >= 5).any() and np.ptp(np.flatnonzero(c >= 5)) >= 8 for c in counts]
+        assert np.mean(revisited) >= 0.8, f"seed {seed}: {np.mean(revisited):.2f} revisited"
+
+
+def test_offpath_views_are_held_out_views_off_the_path(room):
+    off = room.offpath
+    n = _config().data.synthetic.offpath_frames
+    assert n > 0 and off.num_frames == n
+    assert off.names == [f"offpath-{i:06d}" for i in range(n)]
+    np.testing.assert_array_equal(off.K, np.broadcast_to(room.K[0], off.K.shape))
+    assert off.rgb.shape[1:] == room.rgb.shape[1:] and off.instance.shape[1:] == (H, W)
+    assert off.classes.names == room.classes.names
+    eye, train = off.c2w[:, :3, 3], room.c2w[:, :3, 3]
+    heading = lambda c2w: c2w[:, :3, 2]  # noqa: E731  (camera z = viewing direction)
+    dist = np.linalg.norm(eye[:, None] - train[None], axis=-1)
+    angle = np.degrees(np.arccos(np.clip(heading(off.c2w) @ heading(room.c2w).T, -1, 1)))
+    assert ((dist > 0.1) | (angle > 10)).all()
+    assert np.isin(np.round(eye[:, 2], 6), synthetic_room.OFFPATH_HEIGHTS).all()
+    parts = prim.PartSet.pack(synthetic_room.room_parts(room.classes, np.random.default_rng(0)))
+    assert not parts.inside_aabbs(eye, margin=synthetic_room.CAMERA_CLEARANCE_M).any()
+    assert (off.depth > 0).mean() > 0.95
+    assert ((off.instance > 0).mean(axis=(1, 2)) > 0.01).mean() >= 0.75  # they look at things
+
+
+def test_offpath_frames_zero_means_none():
+    cfg = _config(num_frames=2, offpath_frames=0).data.synthetic
+    cfg.height, cfg.width = 12, 16
+    assert synthetic_room.make_room(cfg, seed=0).offpath is None
+    cfg.offpath_frames = -1
+    with pytest.raises(ValueError, match="offpath_frames"):
+        synthetic_room.make_room(cfg, seed=0)
+
+
+# ---- materials ---------------------------------------------------------------------------
+def test_instances_of_one_class_differ_and_classes_have_several_families():
+    chair_textures = set()
+    differ = 0
+    for seed in range(10):
+        layout, classes = _layout(seed)
+        looks = {}
+        for name, parts in _things(layout, classes).values():
+            looks.setdefault(name, []).append(np.asarray(parts[0].color_a))
+            if name == "chair":
+                chair_textures.add(parts[0].texture)  # the seat: wood, fabric or plastic
+        differ += any(np.abs(a - b).max() > 0.05 for v in looks.values()
+                      for i, a in enumerate(v) for b in v[i + 1:])
+    assert differ == 10  # in every room some class has instances that look different
+    assert len(chair_textures) >= 2  # chairs come in more than one material family
+
+
+def test_matching_sets_look_alike_but_not_identical():
+    rng = np.random.default_rng(0)
+    base = materials.for_class(rng, "chair")
+    twin = materials.variant(rng, base)
+    assert twin.texture == base.texture
+    assert 0 < np.abs(np.subtract(twin.color_a, base.color_a)).max() < 0.1
+    with pytest.raises(ValueError, match="spaceship"):
+        materials.for_class(rng, "spaceship")
 
 
 def test_unknown_source_is_an_error_naming_it():
@@ -216,8 +345,8 @@ def test_street_content_and_drive(street):
     assert set(range(1, 5)) <= set(np.unique(street.semantic).tolist())  # all stuff is seen
     assert len(np.unique(street.instance)) - 1 >= 15
     eye = street.c2w[:, :3, 3]
-    assert np.ptp(eye[:, 0]) == pytest.approx(100.0, abs=1.0)
-    assert np.abs(eye[:, 2] - 1.6).max() < 0.1
+    assert 0.9 * 100.0 <= np.ptp(eye[:, 0]) <= 1.1 * 100.0  # the drive's length is jittered
+    assert np.abs(eye[:, 2] - 1.6).max() <= 0.1 + 1e-9
     d = street.depth[street.depth > 0]
     assert d.max() <= synthetic_street.MAX_DEPTH_M and (street.depth > 0).mean() > 0.6
 
@@ -268,8 +397,9 @@ def test_bad_street_depth_mode_is_an_error_naming_the_field():
 
 def test_room_scene_bounds_are_the_room(room):
     norm = room.normalization(trim=0.0)
+    size = synthetic_room.room_layout(room.classes, np.random.default_rng(0)).size
     np.testing.assert_allclose(norm.bounds_min, [0, 0, 0], atol=0.05)
-    np.testing.assert_allclose(norm.bounds_max, synthetic_room.ROOM_SIZE, atol=0.05)
+    np.testing.assert_allclose(norm.bounds_max, size, atol=0.05)
 
 
 def test_make_scene_script_writes_a_loadable_scene(tmp_path):

@@ -47,6 +47,21 @@ class Builder:
             return sem, self.next_instance - 1
         return sem, 0
 
+    def mark(self) -> tuple[int, int]:
+        """A point to `rollback` to: (number of parts, next instance id)."""
+        return len(self.parts), self.next_instance
+
+    def rollback(self, mark: tuple[int, int]) -> None:
+        """Forget the parts and instance ids made since `mark` (a placement that did not fit)."""
+        del self.parts[mark[0]:]
+        self.next_instance = mark[1]
+
+    def shift(self, start: int, dx: float, dy: float) -> None:
+        """Move the parts made since index `start` by (dx, dy) metres on the ground."""
+        self.parts[start:] = [dataclasses.replace(
+            p, center=(p.center[0] + dx, p.center[1] + dy, p.center[2]))
+            for p in self.parts[start:]]
+
     def add(self, kind, center, size, look: Look, labels, *, pose=(0.0, 0.0, 0.0), R=None):
         x, y, yaw = pose
         Ry = prim.yaw_matrix(yaw)
@@ -55,3 +70,9 @@ class Builder:
             size=tuple(size), R=Ry @ (np.eye(3) if R is None else R), semantic=labels[0],
             instance=labels[1], texture=look.texture, color_a=look.color_a,
             color_b=look.color_b, tex_scale=look.scale, tex_seed=look.seed))
+
+
+def compose(group_yaw: float, x: float, y: float, yaw: float = 0.0) -> tuple:
+    """World pose (x, y, yaw) of a member at (x, y, yaw) in a group frame at the origin."""
+    c, s = np.cos(group_yaw), np.sin(group_yaw)
+    return (c * x - s * y, s * x + c * y, group_yaw + yaw)
