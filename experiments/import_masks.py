@@ -6,7 +6,8 @@
   python experiments/import_masks.py --format coco --in preds.json --out masks/ \
       --classes "chair,table,wall|wall|stuff" --size 640x480 --strict
 
-then run with --config.perception.masks.backend=precomputed --config.perception.precomputed.path=masks/
+then run with --config.perception.masks.backend=precomputed
+--config.perception.precomputed.path=masks/
 """
 
 import argparse

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import json
 import shutil
 import sys
@@ -57,7 +58,7 @@ def write_flat_room(folder: Path, seed: int = 0) -> tuple[Path, Scene]:
 
 # ---- input layouts ------------------------------------------------------------------------
 def write_sequences(flat: Path, dest: Path) -> Path:
-    """dest/seq-01 (frames 0, 1), dest/seq-02 (2, 3); camera-intrinsics.txt, classes.json in dest."""
+    """dest/seq-01 (frames 0, 1) and dest/seq-02 (2, 3); K and classes.json in dest."""
     for seq, frames in (("seq-01", (0, 1)), ("seq-02", (2, 3))):
         (dest / seq).mkdir(parents=True)
         for i in frames:
@@ -247,7 +248,8 @@ def write_examples(out: Path) -> dict[str, Path]:
             "grounded_sam": write_grounded_sam(masks, out / "masks_grounded_sam"),
             "instance_pngs": write_instance_pngs(masks, out / "masks_instance_pngs"),
             "instance_csv": write_instance_csv(masks, out / "masks_csv" / "masks.csv"),
-            "coco": write_coco(masks, out / "masks_coco.json", rle=True)}
+            "coco": write_coco(masks, out / "masks_coco.json",  # RLE where pycocotools is
+                               rle=importlib.util.find_spec("pycocotools") is not None)}
 
 
 def main() -> None:
