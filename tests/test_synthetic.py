@@ -389,6 +389,39 @@ def test_lidar_depth_is_a_sparse_subset_of_dense_depth(street):
     assert not mask[:90].any()  # nothing far above the horizon (top ring is +2 deg)
 
 
+def test_street_varies_with_the_seed_and_never_comes_too_close():
+    classes = ClassRegistry.from_specs(synthetic_street.STREET_CLASSES)
+    counts, lengths, heights = set(), set(), set()
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        style = synthetic_street.street_style(rng, 100.0)
+        parts = prim.PartSet.pack(synthetic_street.street_parts(classes, rng, style))
+        c2w = synthetic_street.street_trajectory(20, style, rng)
+        off = synthetic_street.offpath_poses(6, style, parts, rng)
+        for poses in (c2w, off):
+            assert not parts.inside_aabbs(poses[:, :3, 3],
+                                          margin=synthetic_street.CAMERA_CLEARANCE_M).any()
+        thing = parts.instance > 0
+        counts.add(tuple(len(np.unique(parts.instance[thing & (parts.semantic == c)]))
+                         for c in range(5, 9)))
+        lengths.add(round(style.length, 3))
+        building = parts.semantic == classes.id_of("building")
+        heights.add(round(float(parts.size[building, 2].max()), 3))
+    assert len(counts) == 10 and len(lengths) == 10 and len(heights) == 10
+
+
+def test_street_offpath_views_stand_on_the_sidewalk_or_the_other_lane(street):
+    off = street.offpath
+    assert off.num_frames == _config("synthetic_street").data.synthetic.offpath_frames > 0
+    assert off.names[0] == "offpath-000000" and off.outdoor
+    eye = off.c2w[:, :3, 3]
+    on_walk = (np.abs(eye[:, 1]) >= 5.0) & (eye[:, 2] >= 1.3)
+    other_lane = np.abs(eye[:, 1] + synthetic_street.LANE_Y) <= 0.3
+    assert (on_walk | other_lane).all() and on_walk.any() and other_lane.any()
+    assert np.linalg.norm(eye[:, None] - street.c2w[None, :, :3, 3], axis=-1).min() > 2.0
+    assert (off.depth > 0).mean() > 0.5 and len(np.unique(off.instance)) > 5
+
+
 def test_bad_street_depth_mode_is_an_error_naming_the_field():
     with pytest.raises(ValueError, match="street_depth"):
         synthetic.make_synthetic_scene(_config("synthetic_street", num_frames=2,
