@@ -3,7 +3,8 @@
 On a synthetic scene with ground truth, stage 2 is trained on the GT labels (remapped to the
 config's classes) except that one thing class is unknown (0) in every frame wherever its
 pixels back-project beyond the middle of the GT mesh's bounding box along one axis, so those
-objects are never labelled anywhere. Features are the simulated DINOv2 (perception), PCA'd to
+objects are never labelled anywhere. Features are the GT-derived oracle DINOv2
+(perception/simulated_features.py, features.backend=oracle: it reads the GT ids), PCA'd to
 config.field.feature_dim as the perception stage does. Evaluated on training views over the
 region's pixels (every `stride`-th row and column):
   propagated         the field's volume-rendered semantic argmax (as geometry.views.label_images)
@@ -52,11 +53,11 @@ class HiddenRegion:
 
 def simulated_features(scene: Scene, config: ml_collections.ConfigDict, *,
                        patch: int = DINO_PATCH) -> np.ndarray:
-    """float16 [N, h, w, D]: the simulated DINOv2 of every frame, PCA'd to field.feature_dim.
+    """float16 [N, h, w, D]: the oracle (GT-derived) DINOv2 of every frame, PCA'd to feature_dim.
 
-    Same model, seeds and PCA sampling as the perception stage; `patch` is the ViT patch in
-    pixels of these frames (the perception stage's is 14: pass less to keep the grid of a
-    larger frame when the frames are shrunk for a test).
+    Same model, seeds and PCA sampling as the perception stage's oracle backend; `patch` is
+    the ViT patch in pixels of these frames (the perception stage's is 14: pass less to keep
+    the grid of a larger frame when the frames are shrunk for a test).
     """
     model_ = OracleFeatures(scene, config)
     seed = int(config.seed)
