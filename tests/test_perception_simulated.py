@@ -367,3 +367,39 @@ def test_occluded_and_far_things_are_missed_more():
                 found[v, int(np.bincount(inst[d.mask]).argmax())] += 1
     near_whole, far, near_hidden = found[0, 1], found[0, 2], found[1, 1]
     assert near_whole > far and near_whole > near_hidden + 10, found
+
+
+@pytest.mark.parametrize("persistence", [0.0, 1.0])
+def test_false_positives_persist_in_the_world(room, persistence):
+    """At persistence 1 hallucinations come back at the same world place; at 0 they don't."""
+    from panrecon_jax.data import camera
+    config, scene = room
+    config = config.copy_and_resolve_references()
+    for knob, value in quiet(false_pos=1.5).items():
+        if knob in ("stuff_miss", "confusion", "over_seg", "under_seg", "bleed", "boundary_px",
+                    "jagged", "false_pos") or knob.startswith("miss_"):
+            config.perception.simulated[knob] = value
+    config.perception.simulated.persistence = persistence
+    model = SimulatedMasks(scene, config)
+    thing = model.registry.thing_mask()
+    places = []  # (frame, world point) of each false positive
+    for i in range(scene.num_frames):
+        _, inst = model.true_labels(i)
+        depth = scene.eval_depth(i)
+        for d in model(None, i, scene.names[i]):
+            on = d.mask & (depth > 0)
+            if thing[d.class_id] and on.any() and (inst[d.mask] == 0).mean() > 0.9:
+                v, u = np.nonzero(on)
+                pts = camera.camera_dirs(scene.K[i], np.stack([u, v], 1)) * depth[v, u][:, None]
+                world = pts @ scene.eval_c2w[i][:3, :3].T + scene.eval_c2w[i][:3, 3]
+                places.append((i, np.median(world, 0)))
+    assert len(places) > 10
+    frames = np.array([f for f, _ in places])
+    pts = np.stack([x for _, x in places])
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    dist[frames[:, None] == frames[None]] = np.inf
+    revisited = (dist.min(1) < 0.3).mean()
+    if persistence == 1.0:
+        assert revisited > 0.8, revisited
+    else:
+        assert revisited < 0.5, revisited

@@ -23,8 +23,11 @@ average the errors away. Failure modes, one knob each (rate q):
   and jagged edges from a low-resolution noise field of amplitude `jagged`.
 - over-segmentation: a thing cut in two along a random line (q = `over_seg`);
   under-segmentation: two touching same-class things become one mask (q = `under_seg`).
-- false positives: Poisson(`false_pos`) blobs per frame with a random thing class. They are
-  per frame only (not anchored to anything in the scene), so voting does remove them.
+- false positives: `false_pos` per frame on average, a random thing class each. The
+  persistent share p of them are hallucinations anchored in the scene (`Anchors`: discs
+  on the GT mesh's stuff surfaces, fixed class, detected whenever in view; as many anchors
+  as give p * `false_pos` in view per frame); the rest, and all of them without a GT mesh,
+  are Poisson blobs drawn per frame.
 - instance ids: the detection order is shuffled, so ids are random in every frame.
 
 Persistence (config.perception.simulated.persistence, p in [0, 1]): each object (a GT thing
@@ -81,7 +84,12 @@ BLEED_MAX_FRAC = 0.1  # ... by at most this share of the frame height (ours)
 SCORE_OBJECT, SCORE_SIZE, SCORE_BORDER = 1.0, 0.8, 0.5
 # Object keys (kind, ids...): things by GT instance id, stuff (and thing pixels without an
 # instance) by class, touching pairs by their sorted GT ids; FRAME keys frame-level draws.
-THING, STUFF, PAIR, FRAME = 1, 2, 3, 4
+THING, STUFF, PAIR, FRAME, ANCHOR = 1, 2, 3, 4, 5
+# Persistent false positives (ours): hallucinations anchored on the GT mesh's stuff surfaces,
+# discs of this radius range (m) facing the camera; visibility within this depth tolerance
+ANCHOR_RADIUS_M = (0.1, 0.35)
+ANCHOR_TOL_M = 0.1
+ANCHOR_CANDIDATES, ANCHOR_FRAMES = 2000, 40  # sample sizes to measure how often one is seen
 # Failure modes with a per-object part: one latent and one per-frame uniform each
 MODES = ("miss", "confusion", "over_seg", "bleed", "under_seg", "boundary")
 MODE = {name: k for k, name in enumerate(MODES)}
@@ -194,6 +202,9 @@ class FrameView:
 
     depth: np.ndarray | None = None  # float [H, W] metres, 0 = none
     footprint: dict[int, int] | None = None  # GT instance id -> unoccluded pixels in frame
+    # persistent false positives seen in this frame: (mask bool [H, W], class id, anchor
+    # index); None = the scene has no anchors (all false positives are per frame)
+    hallucinations: list[tuple[np.ndarray, int, int]] | None = None
 
 
 @dataclasses.dataclass
@@ -408,9 +419,18 @@ def simulate_detections(sem: np.ndarray, inst: np.ndarray, registry: ClassRegist
             noisy = _noisy_boundary(piece, radius, params["jagged"], draw.rng)
             if noisy.any():
                 dets.append(Detection(noisy, label, score, registry.names[label - 1]))
+    for mask, cls, k in view.hallucinations or ():
+        draw = _FrameDraw(draws.habit((ANCHOR, k)), draws.frame(frame, (ANCHOR, k)), p)
+        noisy = _noisy_boundary(mask, _radius(draw.u[MODE["boundary"]], params, hw[0]),
+                                params["jagged"], draw.rng)
+        if noisy.any():
+            score = belief_score(draw.confidence, draw.noise, noisy.sum() / npx,
+                                 _touches_border(noisy), params["score_noise"])
+            dets.append(Detection(noisy, cls, score, registry.names[cls - 1]))
     rng = draws.frame(frame, (FRAME,))
     thing_ids = np.flatnonzero(thing)
-    for _ in range(rng.poisson(params["false_pos"]) if thing_ids.size else 0):
+    fresh = params["false_pos"] * (1.0 - p if view.hallucinations is not None else 1.0)
+    for _ in range(rng.poisson(fresh) if thing_ids.size else 0):
         blob = _noisy_boundary(_blob(hw, rng), _radius(rng.random(), params, hw[0]),
                                params["jagged"], rng)
         cls = int(rng.choice(thing_ids))
@@ -463,6 +483,58 @@ class MeshFootprints:
         return {k: int(c.sum()) for k, c in canvases.items()}
 
 
+@dataclasses.dataclass(frozen=True)
+class Anchors:
+    """Persistent hallucinations: world points on stuff surfaces the detector reads as things."""
+
+    points: np.ndarray  # float [A, 3] world metres
+    classes: np.ndarray  # int [A] prompt thing class ids
+    radius_m: np.ndarray  # float [A] disc radius
+
+    @classmethod
+    def place(cls, scene: Scene, thing_ids: np.ndarray, rate: float,
+              rng: np.random.Generator) -> "Anchors | None":
+        """Enough anchors for `rate` of them in view per frame on average (None: no GT mesh).
+
+        Candidates are stuff vertices of the GT mesh; how often one is seen is measured on a
+        sample of frames (exact poses and depth), and the count rounded stochastically.
+        """
+        mesh = scene.gt_mesh
+        attrs = getattr(mesh, "vertex_attributes", {}) if mesh is not None else {}
+        if "instance" not in attrs or "semantic" not in attrs or not thing_ids.size:
+            return None
+        stuff = np.flatnonzero((np.asarray(attrs["instance"]) == 0)
+                               & (np.asarray(attrs["semantic"]) > 0))
+        if not stuff.size:
+            return None
+        cand = np.asarray(mesh.vertices, np.float64)[
+            rng.choice(stuff, min(ANCHOR_CANDIDATES, stuff.size), replace=False)]
+        frames = np.unique(np.linspace(0, scene.num_frames - 1,
+                                       min(ANCHOR_FRAMES, scene.num_frames)).round().astype(int))
+        seen = np.mean([camera.visible(cand, scene.K[i], scene.eval_c2w[i], scene.eval_depth(i),
+                                       tol=ANCHOR_TOL_M)[0].mean() for i in frames])
+        x = rate / max(seen, 1e-3)
+        n = min(len(cand), int(np.floor(x) + (rng.random() < x - np.floor(x))))
+        pick = rng.choice(len(cand), n, replace=False)
+        lo, hi = np.log(ANCHOR_RADIUS_M)
+        return cls(cand[pick], rng.choice(thing_ids, n),
+                   np.exp(rng.uniform(lo, hi, n)))
+
+    def in_frame(self, K: np.ndarray, c2w: np.ndarray,
+                 depth: np.ndarray) -> list[tuple[np.ndarray, int, int]]:
+        """(disc mask bool [H, W], class, anchor index) of the anchors visible in a frame."""
+        h, w = depth.shape
+        seen, _ = camera.visible(self.points, K, c2w, depth, tol=ANCHOR_TOL_M)
+        uv, z = camera.project(self.points, K, c2w)
+        out = []
+        for k in np.flatnonzero(seen):
+            r = max(1, int(round(K[0, 0] * self.radius_m[k] / z[k])))
+            m = np.zeros((h, w), np.uint8)
+            cv2.circle(m, (int(round(uv[k, 0])), int(round(uv[k, 1]))), r, 1, -1)
+            out.append((m.astype(bool), int(self.classes[k]), int(k)))
+        return out
+
+
 class SimulatedMasks:
     """Mask model over a synthetic scene's ground truth (see module docstring)."""
 
@@ -480,6 +552,10 @@ class SimulatedMasks:
         mesh = scene.gt_mesh
         has_ids = mesh is not None and "instance" in getattr(mesh, "vertex_attributes", {})
         self.footprints = MeshFootprints(mesh) if has_ids else None
+        self.anchors = Anchors.place(
+            scene, np.flatnonzero(self.registry.thing_mask()),
+            self.params["false_pos"] * self.params["persistence"],
+            np.random.default_rng([self.draws.seed, 9]))
 
     def true_labels(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(semantic in prompt ids, instance) int64 [H, W] of frame `index`."""
@@ -490,13 +566,19 @@ class SimulatedMasks:
         return self.remap[gt_sem], np.asarray(self.scene.instance[index], np.int64)
 
     def view(self, index: int, inst: np.ndarray) -> FrameView:
-        """Depth and unoccluded footprints of frame `index` (exact pose, GT mesh)."""
+        """Depth, unoccluded footprints and anchored hallucinations of frame `index` (exact pose)."""
         footprint = None
         if self.footprints is not None:
             ids = np.unique(inst[inst > 0])
             footprint = self.footprints(self.scene.K[index], self.scene.eval_c2w[index],
                                         inst.shape, ids)
-        return FrameView(np.asarray(self.scene.depth[index], np.float32), footprint)
+        hallucinations = None
+        if self.anchors is not None:
+            hallucinations = self.anchors.in_frame(self.scene.K[index],
+                                                   self.scene.eval_c2w[index],
+                                                   self.scene.eval_depth(index))
+        return FrameView(np.asarray(self.scene.depth[index], np.float32), footprint,
+                         hallucinations)
 
     def __call__(self, rgb: np.ndarray, index: int, name: str) -> list[Detection]:
         sem, inst = self.true_labels(index)
