@@ -2,8 +2,9 @@
 
 stage1 (geometry) -> perception (2D labels) -> association -> stage2 (panoptic field) -> export -> eval.
 A stage is skipped when its marker `<workdir>/<stage>/stage.json` exists (written last, after
-all its outputs), so re-running the same command continues a killed run. Re-running a stage
-(`pipeline.rerun`) invalidates the stages after it.
+all its outputs, with their sizes and sha256) and its outputs still match it, so re-running
+the same command continues a killed run and recomputes a stage whose files were damaged.
+Re-running a stage (`pipeline.rerun`) invalidates the stages after it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from panrecon_jax.config import class_registry, config_to_dict, workdir_of
 from panrecon_jax.data.scene import Scene, SceneNorm
 
 STAGES = ("stage1", "perception", "association", "stage2", "export", "eval")
+TRAINING_STAGES = ("stage1", "stage2")  # their checkpoints resume a damaged stage
+# files a later step writes into a stage's folder: not that stage's outputs
+WRITTEN_LATER = {"stage2": ("mesh.ply",), "eval": ("timings.json",)}
 
 
 class Run:
@@ -55,7 +59,10 @@ class Run:
     def norm(self) -> SceneNorm:
         path = self.path("scene_norm.json")
         if path.exists():
-            return SceneNorm.from_json(wd.read_json(path))
+            try:
+                return SceneNorm.from_json(wd.read_json(path))
+            except (ValueError, KeyError, TypeError) as e:  # a pure function of the scene
+                self.log(f"  {path} is unreadable ({e}): recomputed from the scene")
         norm = self.scene.normalization()
         wd.write_json(path, norm.to_json())
         return norm
@@ -65,13 +72,56 @@ class Run:
         return self.path(stage, "stage.json")
 
     def is_complete(self, stage: str) -> bool:
-        return self.marker(stage).exists()
+        """Its marker exists and every output the marker records is intact.
+
+        A damaged stage (unreadable marker, an output missing or of another size / sha256)
+        is said in a log line and its outputs are discarded (training stages: only the
+        damaged files, the checkpoints resume it), so it is recomputed, never trusted.
+        """
+        if not self.marker(stage).exists():
+            return False
+        try:
+            recorded = wd.read_json(self.marker(stage)).get("outputs", {})
+        except (ValueError, AttributeError) as e:
+            self.log(f"  {self.marker(stage)} is unreadable ({e}): stage {stage} runs again")
+            self.marker(stage).unlink()
+            return False
+        folder = self.path(stage)
+        damaged = sorted(rel for rel, want in recorded.items()
+                         if not (folder / rel).is_file() or _file_record(folder / rel) != want)
+        if not damaged:
+            return True
+        self.log(f"  stage {stage}: {len(damaged)} output(s) missing or changed since it "
+                 f"finished ({', '.join(damaged[:4])}{', ...' if len(damaged) > 4 else ''}): "
+                 "recomputing it")
+        if stage in TRAINING_STAGES:
+            for rel in damaged:
+                (folder / rel).unlink(missing_ok=True)
+        else:
+            shutil.rmtree(folder)
+        self.marker(stage).unlink(missing_ok=True)
+        return False
+
+    def write_marker(self, stage: str, seconds: float) -> None:
+        """<stage>/stage.json, written last: the seconds and the size and sha256 of every output."""
+        folder = self.path(stage)
+        skip = {"stage.json", *WRITTEN_LATER.get(stage, ())}
+        outputs = {p.relative_to(folder).as_posix(): _file_record(p)
+                   for p in sorted(folder.rglob("*")) if p.is_file()
+                   and not p.name.startswith(".") and p.relative_to(folder).as_posix() not in skip}
+        wd.write_json(self.marker(stage), {"stage": stage, "seconds": seconds,
+                                           "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                           "outputs": outputs})
 
     def stage_seconds(self, stage: str) -> float | None:
         try:
             return float(wd.read_json(self.marker(stage))["seconds"])
         except (FileNotFoundError, ValueError, KeyError):
             return None
+
+
+def _file_record(path: Path) -> dict:
+    return {"size": path.stat().st_size, "sha256": wd.sha256_file(path)}
 
 
 def _stage_fns() -> dict[str, Callable[[Run], None]]:
@@ -126,15 +176,14 @@ def run(config: ml_collections.ConfigDict, *, log: Callable[[str], None] = print
         else:
             if stage in rerun or invalidated:  # recompute from scratch: no stale checkpoint
                 _clear_training_state(r, stage)
-            if r.marker(stage).exists():
-                r.marker(stage).unlink()
+            r.is_complete(stage)  # a damaged stage's outputs are discarded, never reused
+            r.marker(stage).unlink(missing_ok=True)
             invalidated = True  # later stages depend on this one's outputs
             log(f"[{i + 1}/{len(STAGES)}] {stage} ...")
             t0 = time.time()
             fns[stage](r)
             seconds = time.time() - t0
-            wd.write_json(r.marker(stage), {"stage": stage, "seconds": seconds,
-                                            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
+            r.write_marker(stage, seconds)
             log(f"[{i + 1}/{len(STAGES)}] {stage}: done in {seconds:.1f} s")
         if stage == stop_after:
             break
@@ -189,6 +238,5 @@ def evaluate(workdir: str | Path, *, protocol: str | None = None, render: str | 
                                     "is not complete; run experiments/reconstruct.py first")
     t0 = time.time()
     _stage_fns()["eval"](r)
-    wd.write_json(r.marker("eval"), {"stage": "eval", "seconds": time.time() - t0,
-                                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    r.write_marker("eval", time.time() - t0)
     return wd.read_json(r.path("eval", "metrics.json"))

@@ -7,8 +7,11 @@ run killed mid-write never leaves a half-written file that a resume would trust.
 from __future__ import annotations
 
 import contextlib
+import errno
+import hashlib
 import json
 import os
+import signal
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -17,21 +20,71 @@ import cv2
 import numpy as np
 
 
+# errors of the disk or the workdir's permissions, not of the data: said as such
+_DISK_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS}
+# testing hooks of experiments/fault_campaign.py (unset in normal runs): log every atomic
+# write's path to a file; SIGKILL this process in its n-th atomic write (torn temporary file)
+WRITE_LOG_ENV, KILL_WRITE_ENV = "PANRECON_FAULT_WRITE_LOG", "PANRECON_FAULT_KILL_WRITE"
+_writes = 0
+
+
+class WorkdirWriteError(OSError):
+    """The disk is full or the workdir not writable; the message names the file."""
+
+
+@contextlib.contextmanager
+def disk_errors_named(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raise a full disk / permission OSError as WorkdirWriteError naming `path`."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno not in _DISK_ERRORS or isinstance(e, WorkdirWriteError):
+            raise
+        raise WorkdirWriteError(e.errno, f"{path}: cannot write ({os.strerror(e.errno)}); "
+                                "free disk space or make the workdir writable and run the "
+                                "same command again (files already written are intact)") from e
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; rename it onto `path` on success."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp",
-                               dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with disk_errors_named(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp",
+                                   dir=path.parent)
+        os.close(fd)
+        tmp = Path(tmp)
+        try:
+            yield tmp
+            _fault_hooks(path, tmp)
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+
+def _fault_hooks(path: Path, tmp: Path) -> None:
+    """Testing hooks (WRITE_LOG_ENV, KILL_WRITE_ENV): cost nothing when the variables are unset."""
+    global _writes
+    _writes += 1
+    log = os.environ.get(WRITE_LOG_ENV)
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{path}\n")
+    if os.environ.get(KILL_WRITE_ENV) == str(_writes):
+        with open(tmp, "r+b") as f:  # a torn temporary file, as a kill mid-write leaves
+            f.truncate(tmp.stat().st_size // 2)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (stage markers and checkpoints record their outputs')."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -68,9 +121,10 @@ def read_json(path: str | os.PathLike) -> Any:
 def append_jsonl(path: str | os.PathLike, record: dict) -> None:
     """Append one JSON line (a torn last line is skipped by `read_jsonl`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as f:
-        f.write(json.dumps(record, default=_jsonable) + "\n")
+    with disk_errors_named(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a") as f:
+            f.write(json.dumps(record, default=_jsonable) + "\n")
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:

@@ -1,18 +1,26 @@
 """The training loop of one stage: progress, metrics.jsonl, atomic checkpoints, resume, NaN stop.
 
-workdir_stage/ckpt/state.msgpack holds the whole TrainState (flax.serialization) and
-ckpt/meta.json its step; both are written atomically. Running again on the same workdir
-resumes from there and ends exactly where an uninterrupted run ends (the step's RNG and
-schedules depend only on the step index). Metrics are pulled to the host every log_every
-steps (and at checkpoints); a non-finite loss stops the run with the step range and leaves
-the last good checkpoint in place.
+workdir_stage/ckpt/<step>.state.msgpack holds the whole TrainState (flax.serialization:
+params, Adam state, step, base key) every train.ckpt_every steps or train.ckpt_every_s
+seconds, whichever comes first, and at the end; ckpt/meta.json records the newest step and
+each kept file's sha256. Both are written atomically; the newest KEEP checkpoints are kept.
+Running again on the same workdir resumes from the newest intact checkpoint (a damaged one,
+by its sha256 or its msgpack, is moved aside with a log line and the one before is used; none
+left: the stage starts over) and ends bit-identical to an uninterrupted run: the step's RNG,
+hence its ray batch (batcher.sample_batch), is fold_in(PRNGKey(seed), step) and the
+schedules run on the step, so the state is the whole position of the run. Metrics are pulled
+to the host every log_every steps and before every checkpoint, so a checkpoint is never of a
+non-finite state; a non-finite loss stops the run naming the step and the last checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -28,8 +36,10 @@ from panrecon_jax.train.batcher import TrainData
 from panrecon_jax.train.state import TrainState, init_state
 from panrecon_jax.train.step import make_train_step, optimizer_for, total_steps
 
-CKPT = "ckpt/state.msgpack"
+CKPT_DIR = "ckpt"
 META = "ckpt/meta.json"
+LEGACY_CKPT = "state.msgpack"  # the single checkpoint of runs written before <step>.state.msgpack
+KEEP = 2  # checkpoints kept: the newest, and the one before in case the newest is damaged
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -79,22 +89,67 @@ def sdf_init_plane(config, data: TrainData, norm) -> tuple[float, ...] | None:
     return plane_to_normalized(plane_m, norm.center, norm.scale)
 
 
-def save_checkpoint(workdir_stage: str | Path, state: TrainState) -> None:
-    """Write state atomically (state file first, then the meta that points at its step)."""
-    workdir_stage = Path(workdir_stage)
+def checkpoint_files(workdir_stage: str | Path) -> list[Path]:
+    """The stage's checkpoint files, newest first (temporary and moved-aside ones excluded)."""
+    folder = Path(workdir_stage) / CKPT_DIR
+    files = sorted((p for p in folder.glob("*.state.msgpack") if not p.name.startswith(".")),
+                   reverse=True)  # zero-padded steps: name order is step order
+    legacy = folder / LEGACY_CKPT
+    return files + ([legacy] if legacy.is_file() else [])
+
+
+def save_checkpoint(workdir_stage: str | Path, state: TrainState) -> Path:
+    """Write state atomically as ckpt/<step>.state.msgpack, then the meta recording its sha256;
+    drop all but the newest KEEP. Returns the checkpoint's path."""
+    folder = Path(workdir_stage) / CKPT_DIR
     host = jax.device_get(state)
-    wd.write_bytes(workdir_stage / CKPT, serialization.to_bytes(host))
-    wd.write_json(workdir_stage / META, {"step": int(host.step)})
+    blob = serialization.to_bytes(host)
+    path = folder / f"{int(host.step):08d}.state.msgpack"
+    wd.write_bytes(path, blob)
+    kept = checkpoint_files(workdir_stage)[:KEEP]
+    recorded = (_read_meta(workdir_stage, log=None) or {}).get("sha256", {})
+    sha = {p.name: recorded[p.name] for p in kept if p.name in recorded}
+    sha[path.name] = hashlib.sha256(blob).hexdigest()
+    wd.write_json(Path(workdir_stage) / META, {"step": int(host.step), "file": path.name,
+                                                "sha256": sha})
+    for old in checkpoint_files(workdir_stage)[KEEP:]:
+        old.unlink(missing_ok=True)
+    return path
 
 
-def load_checkpoint(workdir_stage: str | Path, template: TrainState) -> TrainState | None:
-    """The saved state shaped like template, or None when there is no checkpoint."""
-    path = Path(workdir_stage) / CKPT
+def _read_meta(workdir_stage: str | Path, log: Callable[[str], None] | None) -> dict | None:
+    """ckpt/meta.json, or None when missing or unreadable (said in a log line)."""
+    path = Path(workdir_stage) / META
     if not path.is_file():
         return None
-    host = jax.device_get(template)
     try:
-        state = serialization.from_bytes(host, path.read_bytes())
+        meta = wd.read_json(path)
+        if isinstance(meta, dict) and isinstance(meta.get("sha256", {}), dict):
+            return meta
+        problem = "not a checkpoint meta object"
+    except ValueError as e:
+        problem = str(e)
+    if log:
+        log(f"  {path} is unreadable ({problem}): checking the checkpoints by their msgpack alone")
+    return None
+
+
+def _restore_raw(path: Path, meta: dict | None) -> tuple[dict | None, str | None]:
+    """(msgpack state dict, None) of an intact checkpoint, or (None, what is wrong with it)."""
+    blob = path.read_bytes()
+    recorded = (meta or {}).get("sha256", {}).get(path.name)
+    if recorded is not None and hashlib.sha256(blob).hexdigest() != recorded:
+        return None, f"its sha256 differs from the one in {META}"
+    try:
+        return serialization.msgpack_restore(blob), None
+    except Exception as e:  # noqa: BLE001 - truncated or garbled msgpack: damaged, whatever it says
+        return None, f"unreadable msgpack ({type(e).__name__}: {e})"
+
+
+def _as_state(path: Path, host, raw: dict):
+    """The restored pytree shaped like host; a checkpoint of another config is an error."""
+    try:
+        state = serialization.from_state_dict(host, raw)
     except Exception as e:  # noqa: BLE001 - name the file whatever went wrong
         raise ValueError(f"{path}: checkpoint does not match this config's train state "
                          f"({type(e).__name__}: {e}); delete it to start over") from None
@@ -102,19 +157,56 @@ def load_checkpoint(workdir_stage: str | Path, template: TrainState) -> TrainSta
     return state
 
 
+def load_newest_intact(workdir_stage: str | Path, template: TrainState, *,
+                       log: Callable[[str], None] = tqdm.write) -> tuple[TrainState, Path] | None:
+    """(state shaped like template, its path) of the newest intact checkpoint, or None.
+
+    A damaged checkpoint is renamed to .<name>.damaged with a log line and the one before is
+    tried; an intact one that does not fit the config raises ValueError (not a fallback).
+    """
+    host = jax.device_get(template)
+    meta = _read_meta(workdir_stage, log)
+    damaged = False
+    for path in checkpoint_files(workdir_stage):
+        raw, problem = _restore_raw(path, meta)
+        if problem is None:
+            if damaged:
+                log(f"  resuming stage from the previous checkpoint {path}")
+            return _as_state(path, host, raw), path
+        aside = path.with_name(f".{path.name}.damaged")
+        path.replace(aside)
+        damaged = True
+        log(f"  checkpoint {path} is damaged ({problem}): moved aside to {aside.name}")
+    if damaged:
+        log(f"  no intact checkpoint left in {Path(workdir_stage) / CKPT_DIR}: the stage starts "
+            "over from step 0")
+    return None
+
+
+def load_checkpoint(workdir_stage: str | Path, template: TrainState) -> TrainState | None:
+    """The newest intact saved state shaped like template, or None when there is none."""
+    found = load_newest_intact(workdir_stage, template)
+    return None if found is None else found[0]
+
+
 def load_params(config, stage: int, workdir_stage: str | Path) -> dict:
-    """Field params of a stage's last checkpoint (for meshing, export, evaluation).
+    """Field params of a stage's newest checkpoint (for meshing, export, evaluation).
 
     Only the params are restored, so a checkpoint whose optimiser state has another layout
-    (written before a change of the optimiser's groups) still gives its field.
+    (written before a change of the optimiser's groups) still gives its field. A damaged
+    newest checkpoint is an error here, never a silent fall back to older params.
     """
-    path = Path(workdir_stage) / CKPT
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no checkpoint of stage {stage}")
+    files = checkpoint_files(workdir_stage)
+    if not files:
+        raise FileNotFoundError(f"{Path(workdir_stage) / CKPT_DIR}: no checkpoint of stage {stage}")
+    path = files[0]
+    raw, problem = _restore_raw(path, _read_meta(workdir_stage, log=tqdm.write))
+    if problem is not None:
+        raise ValueError(f"{path}: checkpoint of stage {stage} is damaged ({problem}); run the "
+                         "same command again to recompute the stage")
     template = jax.device_get(initial_params(config, stage, init_params=None))
     try:
-        saved = serialization.msgpack_restore(path.read_bytes())["params"]
-        params = serialization.from_state_dict(template, saved)
+        params = serialization.from_state_dict(template, raw["params"])
     except Exception as e:  # noqa: BLE001 - name the file whatever went wrong
         raise ValueError(f"{path}: checkpoint params do not match this config's field "
                          f"({type(e).__name__}: {e}); delete it to start over") from None
@@ -139,12 +231,13 @@ def _finite(records: list[dict]) -> bool:
 
 def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, *,
           init_params: dict | None = None, until_step: int | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True, log: Callable[[str], None] = tqdm.write) -> dict:
     """Train stage 1 or 2 on `data` (TrainData; stage 2 needs its labels) and return params.
 
-    norm: SceneNorm of the scene. Resumes from workdir_stage's checkpoint when there is one.
+    norm: SceneNorm of the scene. Resumes from workdir_stage's newest intact checkpoint.
     until_step: stop (with a checkpoint) at this step instead of the last (time-sliced runs,
-    tests); a later call resumes. Raises NonFiniteLoss naming the step range on NaN / inf.
+    tests); a later call resumes. Raises NonFiniteLoss naming the step and the last
+    checkpoint on NaN / inf. log: where resume and damaged-checkpoint lines go.
     """
     workdir_stage = Path(workdir_stage)
     total = total_steps(config, stage)
@@ -158,15 +251,19 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     device_data = data.to_device(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
                                  num_instances=int(config.field.max_instances))
     optimizer = optimizer_for(config, stage=stage)
-    # the plane only shapes a fresh field's values; a checkpoint replaces them anyway
-    plane = (sdf_init_plane(config, data, norm)
-             if builds_fresh_field(config, stage, init_params)
-             and not (workdir_stage / CKPT).is_file() else None)
-    state = init_state(initial_params(config, stage, init_params=init_params, ground_plane=plane),
-                       optimizer, int(config.seed))
-    resumed = load_checkpoint(workdir_stage, state)
+    state = init_state(initial_params(config, stage, init_params=init_params), optimizer,
+                       int(config.seed))
+    resumed = load_newest_intact(workdir_stage, state, log=log)
+    last_ckpt = None if resumed is None else (resumed[1], int(resumed[0].step))
     if resumed is not None:
-        state = jax.tree.map(jnp.asarray, resumed)
+        state = jax.tree.map(jnp.asarray, resumed[0])
+        log(f"  stage {stage}: resuming at step {last_ckpt[1]} from {last_ckpt[0]}")
+    elif builds_fresh_field(config, stage, init_params):
+        # the plane only shapes a fresh field's values (same shapes as the template above)
+        plane = sdf_init_plane(config, data, norm)
+        if plane is not None:
+            state = init_state(initial_params(config, stage, init_params=init_params,
+                                              ground_plane=plane), optimizer, int(config.seed))
     # several devices: state and frames on all of them, the step splits the rays
     state, device_data = parallel.replicate((state, device_data),
                                             parallel.ray_mesh(parallel.num_devices(config)))
@@ -176,20 +273,27 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     step_fn = make_train_step(config, stage=stage)
     log_every = max(int(config.train.log_every), 1)
     ckpt_every = max(int(config.train.ckpt_every), 1)
+    ckpt_every_s = float(config.train.ckpt_every_s)
+    nan_at = int(config.train.debug_nan_at_step)
     batch = int(config.train.batch_rays)
     metrics_path = workdir_stage / "metrics.jsonl"
+    _drop_records_after(metrics_path, start)  # steps a killed run logged past its checkpoint
     last_good, window, t_window, timed = start, [], time.perf_counter(), 0
+    t_ckpt = time.monotonic()
     bar = tqdm(total=total, initial=start, desc=f"stage {stage}", disable=not progress,
                dynamic_ncols=True)
     try:
         for step in range(start + 1, end + 1):
+            if step == nan_at:  # testing hook: the loss of this step is NaN
+                state = state._replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
             state, metrics = step_fn(state, device_data)
             window.append(metrics)
             if step == start + 1:  # the first call compiles: keep it out of rays/s
                 jax.block_until_ready(metrics)
                 t_window, timed = time.perf_counter(), -1
             timed += 1
-            due_ckpt = step % ckpt_every == 0 or step == end
+            due_ckpt = (step % ckpt_every == 0 or step == end
+                        or 0 < ckpt_every_s <= time.monotonic() - t_ckpt)
             if step % log_every == 0 or due_ckpt:
                 records = jax.device_get(window)
                 now = time.perf_counter()
@@ -197,9 +301,11 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                     bad = last_good + 1 + next(i for i, r in enumerate(records)
                                                if not np.isfinite(r["loss"]))
                     raise NonFiniteLoss(
-                        f"stage {stage}: non-finite loss between step {last_good + 1} and "
-                        f"{step} (first seen at step {bad}); the last good checkpoint in "
-                        f"{workdir_stage / CKPT} is kept")
+                        f"stage {stage}: non-finite loss at step {bad} (checked between step "
+                        f"{last_good + 1} and {step}); " + (
+                            f"the last finite checkpoint, step {last_ckpt[1]}, is kept in "
+                            f"{last_ckpt[0]}" if last_ckpt else
+                            f"no checkpoint was written yet in {workdir_stage / CKPT_DIR}"))
                 mean = {k: float(np.mean([r[k] for r in records])) for k in records[0]}
                 rate = batch * timed / max(now - t_window, 1e-9) if timed > 0 else 0.0
                 rec = {"step": step, **mean, "rays_per_s": rate}
@@ -210,7 +316,18 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                 bar.update(step - last_good)
                 last_good, window, t_window, timed = step, [], time.perf_counter(), 0
                 if due_ckpt:
-                    save_checkpoint(workdir_stage, state)
+                    last_ckpt = (save_checkpoint(workdir_stage, state), step)
+                    t_ckpt = time.monotonic()
     finally:
         bar.close()
     return state.params
+
+
+def _drop_records_after(metrics_path: Path, step: int) -> None:
+    """Rewrite metrics.jsonl without records past `step`, so a resumed log has no repeats."""
+    if not metrics_path.is_file():
+        return
+    kept = "".join(json.dumps(r) + "\n" for r in wd.read_jsonl(metrics_path)
+                   if r.get("step", 0) <= step)
+    if kept != metrics_path.read_text():  # also drops a torn last line a kill left
+        wd.write_bytes(metrics_path, kept.encode())

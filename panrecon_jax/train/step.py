@@ -33,6 +33,8 @@ from panrecon_jax.train.batcher import DeviceData, sample_batch
 from panrecon_jax.train.state import TrainState, make_optimizer
 
 TRACES: collections.Counter = collections.Counter()  # traces of the step body, per stage
+# train keys that only the loop reads (cadence, testing hook): changing them reuses the step
+LOOP_ONLY_KEYS = ("log_every", "ckpt_every", "ckpt_every_s", "debug_nan_at_step")
 LOSS_KEYS = ("depth", "sdf_near", "sdf_far", "eikonal", "color", "semantic", "instance",
              "feature")
 
@@ -72,7 +74,8 @@ class StepSpec:
                    batch_rays=int(t.batch_rays), eikonal_samples=int(t.eikonal_samples),
                    sdf_tau_m=float(config.field.sdf_tau_m), sdf_beta=float(config.field.sdf_beta),
                    weights=tuple(sorted((k, float(v)) for k, v in t.weights.items())),
-                   train_json=json.dumps(t.to_dict(), sort_keys=True, default=str),
+                   train_json=json.dumps({k: v for k, v in t.to_dict().items()
+                                          if k not in LOOP_ONLY_KEYS}, sort_keys=True, default=str),
                    total_steps=total_steps(config, stage),
                    devices=parallel.num_devices(config))
 
