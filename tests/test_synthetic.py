@@ -259,6 +259,12 @@ def test_every_seed_generates_with_every_thing_seen_twice_and_revisited():
         assert np.mean(revisited) >= 0.8, f"seed {seed}: {np.mean(revisited):.2f} revisited"
 
 
+def room_layout_path_xy(seed=0, samples=2000):
+    """[samples, 2] plan positions along the training loop of seed's room."""
+    layout, _ = _layout(seed)
+    return layout.path.at(np.linspace(0.0, 1.0, samples))[0][:, :2]
+
+
 def test_offpath_views_are_held_out_views_off_the_path(room):
     off = room.offpath
     n = _config().data.synthetic.offpath_frames
@@ -272,6 +278,9 @@ def test_offpath_views_are_held_out_views_off_the_path(room):
     dist = np.linalg.norm(eye[:, None] - train[None], axis=-1)
     angle = np.degrees(np.arccos(np.clip(heading(off.c2w) @ heading(room.c2w).T, -1, 1)))
     assert ((dist > 0.1) | (angle > 10)).all()
+    # places the loop does not pass: in plan, >= 0.4 m from the path (seed 0's room allows it)
+    path = room_layout_path_xy()
+    assert np.linalg.norm(eye[:, None, :2] - path[None], axis=-1).min() >= 0.4
     assert np.isin(np.round(eye[:, 2], 6), synthetic_room.OFFPATH_HEIGHTS).all()
     parts = prim.PartSet.pack(synthetic_room.room_parts(room.classes, np.random.default_rng(0)))
     assert not parts.inside_aabbs(eye, margin=synthetic_room.CAMERA_CLEARANCE_M).any()
