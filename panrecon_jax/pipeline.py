@@ -1,4 +1,4 @@
-"""The two-stage run over one workdir, stage by stage (DESIGN sections 1 and 8).
+"""The two-stage run over one workdir, stage by stage (docs/stages.md, docs/workdir.md).
 
 stage1 (geometry) -> perception (2D labels) -> association -> stage2 (panoptic field) -> export -> eval.
 A stage is skipped when its marker `<workdir>/<stage>/stage.json` exists (written last, after
@@ -13,15 +13,19 @@ import functools
 import json
 import shutil
 import time
+import warnings
 from pathlib import Path
 from typing import Callable
 
 import ml_collections
 import numpy as np
 
+from panrecon_jax import validate
 from panrecon_jax import workdir as wd
-from panrecon_jax.config import class_registry, config_to_dict, workdir_of
+from panrecon_jax.config import (base_defaults, class_registry, complete_from_defaults,
+                                 config_to_dict, workdir_of)
 from panrecon_jax.data.scene import Scene, SceneNorm
+from panrecon_jax.workdir_lock import WorkdirLock
 
 STAGES = ("stage1", "perception", "association", "stage2", "export", "eval")
 TRAINING_STAGES = ("stage1", "stage2")  # their checkpoints resume a damaged stage
@@ -153,32 +157,66 @@ def _write_config(run: Run) -> None:
     wd.write_json(path, resolved)
 
 
+def pending_stages(r: Run, rerun: list[str], stop_after: str) -> list[str]:
+    """The stages this call will run: incomplete, rerun, or after one that runs."""
+    out = []
+    for stage in STAGES:
+        if out or stage in rerun or not r.is_complete(stage):
+            out.append(stage)
+        if stage == stop_after:
+            break
+    return out
+
+
+def _rerun_list(config: ml_collections.ConfigDict) -> list[str]:
+    return [s.strip() for s in str(config.pipeline.rerun).split(",") if s.strip()]
+
+
+def checked_run(config: ml_collections.ConfigDict, *, log: Callable[[str], None] = print) -> Run:
+    """The Run of `config` after checking the config and every input its pending stages read:
+    one `UserInputError` lists all problems (validate.py)."""
+    problems = validate.config_problems(config)
+    r = None
+    if not validate.blocks_inputs(problems):
+        r = Run(config, log=log)
+        pending = pending_stages(r, _rerun_list(config), config.pipeline.stop_after)
+        if pending:
+            problems += validate.input_problems(r, pending)
+    validate.raise_if_any(problems, f"run {config.name!r}")
+    return r
+
+
 def run(config: ml_collections.ConfigDict, *, log: Callable[[str], None] = print) -> dict:
-    """Run (or continue) every stage up to `pipeline.stop_after`; returns the eval metrics."""
+    """Run (or continue) every stage up to `pipeline.stop_after`; returns the eval metrics.
+
+    Every bad input is reported before any stage starts (`checked_run`); one run at a time
+    holds the workdir (its `.lock`, workdir_lock.py).
+    """
+    r = checked_run(config, log=log)
+    with WorkdirLock(r.dir, log=log):
+        return _run_stages(r)
+
+
+def _run_stages(r: Run) -> dict:
+    config, log = r.config, r.log
     stop_after = config.pipeline.stop_after
-    if stop_after and stop_after not in STAGES:
-        raise ValueError(f"config.pipeline.stop_after={stop_after!r}: expected one of {STAGES}")
-    rerun = [s.strip() for s in str(config.pipeline.rerun).split(",") if s.strip()]
-    unknown = [s for s in rerun if s not in STAGES]
-    if unknown:
-        raise ValueError(f"config.pipeline.rerun names unknown stages {unknown}; stages: {STAGES}")
-    r = Run(config, log=log)
-    r.dir.mkdir(parents=True, exist_ok=True)
+    rerun = _rerun_list(config)
+    pending = pending_stages(r, rerun, stop_after)
     _write_config(r)
     log(f"panrecon_jax: run {config.name!r} in {r.dir}")
     fns = _stage_fns()
-    invalidated = False
     t_all = time.time()
     for i, stage in enumerate(STAGES):
-        if r.is_complete(stage) and stage not in rerun and not invalidated:
+        if stage not in pending:
             log(f"[{i + 1}/{len(STAGES)}] {stage}: complete, skipped "
                 f"({r.stage_seconds(stage) or 0:.1f} s when it ran)")
         else:
-            if stage in rerun or invalidated:  # recompute from scratch: no stale checkpoint
+            # recompute from scratch (no stale checkpoint) when asked or after an earlier
+            # stage ran: later stages depend on its outputs
+            if stage in rerun or stage != pending[0]:
                 _clear_training_state(r, stage)
             r.is_complete(stage)  # a damaged stage's outputs are discarded, never reused
             r.marker(stage).unlink(missing_ok=True)
-            invalidated = True  # later stages depend on this one's outputs
             log(f"[{i + 1}/{len(STAGES)}] {stage} ...")
             t0 = time.time()
             fns[stage](r)
@@ -215,28 +253,49 @@ def _print_summary(r: Run, metrics: dict, timings: dict, wall: float) -> None:
         log("  stage-1 mesh: " + json.dumps(m))
 
 
-def load_run_config(workdir: str | Path) -> ml_collections.ConfigDict:
-    """The resolved config a run wrote to <workdir>/config.json (for re-evaluation)."""
+# Keys whose value in runs made before the key existed differs from today's default: a stored
+# config without them ran the old way (test views were volume-rendered before eval.render).
+OLD_RUN_VALUES = {"eval.render": "volume"}
+
+
+def _stored_config(workdir: str | Path) -> tuple[ml_collections.ConfigDict, list[str]]:
+    """(<workdir>/config.json completed from configs/base.py, the dotted keys it lacked)."""
     path = Path(workdir) / "config.json"
-    config = ml_collections.ConfigDict(wd.read_json(path))
+    config, filled = complete_from_defaults(wd.read_json(path), base_defaults())
     config.workdir = str(workdir)
-    return config
+    if filled:
+        warnings.warn(f"{path} lacks {len(filled)} config keys (a run from an older version): "
+                      f"they take today's defaults from configs/base.py: {filled}", stacklevel=3)
+    return config, filled
+
+
+def load_run_config(workdir: str | Path) -> ml_collections.ConfigDict:
+    """The resolved config a run wrote to <workdir>/config.json (for re-evaluation), with the
+    keys it lacks taken from configs/base.py and named in a warning."""
+    return _stored_config(workdir)[0]
 
 
 def evaluate(workdir: str | Path, *, protocol: str | None = None, render: str | None = None,
              log: Callable[[str], None] = print) -> dict:
     """Re-run the eval stage of an existing run (needs its stage2 and export outputs)."""
-    config = load_run_config(workdir)
+    config, filled = _stored_config(workdir)
+    for key in filled:
+        if key in OLD_RUN_VALUES:
+            group, name = key.split(".")
+            config[group][name] = OLD_RUN_VALUES[key]
+            log(f"  {key} = {OLD_RUN_VALUES[key]!r}: how runs without the key worked")
     if protocol:
         config.eval.protocol = protocol
-    if render or "render" not in config.eval:  # runs from before the switch were volume-rendered
-        config.eval.render = render or "volume"
+    if render:
+        config.eval.render = render
     r = Run(config, log=log)
-    for stage in ("stage2", "export"):
-        if not r.is_complete(stage):
-            raise FileNotFoundError(f"{r.marker(stage)}: stage {stage!r} of the run in {workdir} "
-                                    "is not complete; run experiments/reconstruct.py first")
-    t0 = time.time()
-    _stage_fns()["eval"](r)
-    r.write_marker("eval", time.time() - t0)
+    with WorkdirLock(r.dir, log=log):
+        for stage in ("stage2", "export"):
+            if not r.is_complete(stage):
+                raise FileNotFoundError(f"{r.marker(stage)}: stage {stage!r} of the run in "
+                                        f"{workdir} is not complete; run "
+                                        "experiments/reconstruct.py first")
+        t0 = time.time()
+        _stage_fns()["eval"](r)
+        r.write_marker("eval", time.time() - t0)
     return wd.read_json(r.path("eval", "metrics.json"))
