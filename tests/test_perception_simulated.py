@@ -403,3 +403,28 @@ def test_false_positives_persist_in_the_world(room, persistence):
         assert revisited > 0.8, revisited
     else:
         assert revisited < 0.5, revisited
+
+
+@pytest.mark.parametrize("persistence", [0.0, 1.0])
+def test_a_bleeding_mask_spills_into_the_same_class_in_every_view(persistence):
+    registry = class_registry(toy_config())
+    sem, inst = object_grid(registry, "chair")
+    # wall above row 30, floor below: both lie within a bleed's reach of the second row
+    # of chairs (ids 7-12, rows 32-54)
+    sem[30:] = np.where(inst[30:] > 0, sem[30:], registry.id_of("floor"))
+    params = quiet(bleed=0.5, persistence=persistence)
+    into = {}  # (seed, GT id) -> classes bled into, per frame
+    for seed in range(4):
+        draws = DetectorDraws(seed, registry.num_classes)
+        for f in range(20):
+            for d in simulate_detections(sem, inst, registry, params, draws, f):
+                if d.class_id != registry.id_of("chair"):
+                    continue
+                k = int(np.bincount(inst[d.mask & (inst > 0)]).argmax())
+                spilled = np.unique(sem[d.mask & (inst == 0)])
+                into.setdefault((seed, k), set()).update(spilled.tolist())
+    both = np.mean([len(v) == 2 for (_, k), v in into.items() if k > 6])
+    if persistence == 1.0:  # one background per object
+        assert all(len(v) <= 1 for v in into.values()), into
+    else:  # in some views the floor, in others the wall
+        assert both > 0.5, into
