@@ -10,8 +10,10 @@ checked here, not after 10 minutes of training. Every problem found goes into on
 Cost on a real scene: every frame file's header and end marker is read (PNG IHDR and IEND,
 JPEG SOF and EOI: a few KB per file, no decode), which catches truncated files, 8-bit depth
 and sizes; a spread of up to `DECODE_SAMPLE` colour frames is decoded in full (depth: the
-Scene's own sample); precomputed masks are read in full, one frame at a time (their ids must
-be checked against the JSON), and feature files by their .npy header only.
+Scene's own sample). Precomputed masks: every frame's files, PNG header and whole JSON
+(classes against the prompt list); a spread of up to `MASK_DECODE_SAMPLE` frames is decoded
+in full, ids in the PNG against the JSON (the perception stage checks the rest when it reads
+them). Feature files are read by their .npy header only.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 from panrecon_jax.errors import UserInputError
 
 DECODE_SAMPLE = 64  # colour frames decoded in full, spread over the scene
+MASK_DECODE_SAMPLE = 500  # precomputed mask frames decoded in full (the others: header, JSON)
 MAX_LINES = 60  # problems listed in one error; the rest are counted
 FILES_PER_PROBLEM = 5  # files named per identical problem; the rest are counted
 MIN_TRAIN_FRAMES = 1
@@ -232,6 +235,29 @@ def _frame_problems(scene, problems: Problems, log: Callable[[str], None]) -> No
             problems.add_error(e)
 
 
+def _mask_files_problem(paths: dict, name: str, registry, hw: tuple[int, int],
+                        problems: Problems) -> None:
+    """A precomputed mask frame without decoding its PNG: both files, the PNG header (size,
+    one channel, 8/16 bit, not truncated) and the whole JSON (classes in the prompt list)."""
+    from panrecon_jax.data.readers import image_header
+    from panrecon_jax.perception.precomputed import read_instances
+
+    for key in ("instance", "json"):
+        if not paths[key].is_file():
+            raise FileNotFoundError(f"{paths[key]}: missing for frame {name!r} (every frame "
+                                    f"needs <name>.instance.png and <name>.json)")
+    h = image_header(paths["instance"])
+    if h.channels != 1 or h.bit_depth not in (8, 16):
+        problems.add(f"{paths['instance']}: instance map must be a single-channel uint16 (or "
+                     f"uint8) PNG, got {h.channels} channels of {h.bit_depth} bits")
+    elif h.hw != tuple(hw):
+        problems.add(f"{paths['instance']}: instance map is {h.width}x{h.height} (WxH) but the "
+                     f"frame is {hw[1]}x{hw[0]}")
+    elif not h.complete:
+        problems.add(f"{paths['instance']}: truncated PNG (no IEND chunk)")
+    read_instances(paths["json"], registry)
+
+
 def _perception_problems(run, train_scene, problems: Problems) -> None:
     """The perception backends' inputs: precomputed files, model files, ground truth."""
     from panrecon_jax.perception.precomputed import frame_paths, read_frame_labels
@@ -258,11 +284,16 @@ def _perception_problems(run, train_scene, problems: Problems) -> None:
         return
     registry = prompt_registry(run.config)
     hw = (train_scene.height, train_scene.width)
+    n = train_scene.num_frames
+    decoded = set(np.linspace(0, n - 1, min(n, MASK_DECODE_SAMPLE)).round().astype(int).tolist())
     feature_shapes: dict[tuple, list[str]] = {}
-    for name in train_scene.names:
+    for i, name in enumerate(train_scene.names):
         if masks == "precomputed":
             try:
-                read_frame_labels(folder, name, registry, hw)
+                if i in decoded:  # everything, ids in the PNG against the JSON included
+                    read_frame_labels(folder, name, registry, hw)
+                else:
+                    _mask_files_problem(frame_paths(folder, name), name, registry, hw, problems)
             except (ValueError, FileNotFoundError) as e:
                 problems.add_error(e)
         if features == "precomputed":

@@ -15,7 +15,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from panrecon_jax import pipeline
+from panrecon_jax import pipeline, validate
 from panrecon_jax.config import load_config
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.readers import image_header
@@ -212,6 +212,22 @@ def test_a_mask_class_not_in_the_prompt_list_is_named_with_the_list(setup):
                                                             "score": 0.5}]})
     err, _ = check(config)
     assert "frame-000000.json" in err and "'giraffe'" in err and "['wall', 'chair']" in err
+
+
+def test_masks_outside_the_decoded_sample_are_checked_by_header_and_json(setup, monkeypatch):
+    _, masks, config = setup
+    monkeypatch.setattr(validate, "MASK_DECODE_SAMPLE", 1)  # decodes frame 0 only
+    write_masks(masks, ["frame-000001"], hw=(H // 2, W // 2))
+    write_json(masks / "frame-000003.json", {"instances": [{"id": 5, "class": "giraffe",
+                                                            "score": 0.5}]})
+    (masks / "frame-000005.json").unlink()
+    data = (masks / "frame-000007.instance.png").read_bytes()
+    write_bytes(masks / "frame-000007.instance.png", data[:-20])
+    err, _ = check(config)
+    assert f"frame-000001.instance.png: instance map is {W // 2}x{H // 2}" in err
+    assert "frame-000003.json" in err and "'giraffe'" in err
+    assert "frame-000005.json: missing" in err
+    assert "frame-000007.instance.png: truncated" in err
 
 
 def test_label_pngs_of_the_wrong_size_are_named(setup):

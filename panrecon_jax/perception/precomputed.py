@@ -78,7 +78,7 @@ def _read_label_png(path: Path, hw: tuple[int, int] | None, what: str) -> np.nda
     return image.astype(np.int64)
 
 
-def _read_instances(path: Path, registry: ClassRegistry):
+def read_instances(path: Path, registry: ClassRegistry):
     """(ids int64 [K], class ids int64 [K], scores float64 [K]) from a frame JSON."""
     doc = read_json(path)
     items = doc.get("instances") if isinstance(doc, dict) else None
@@ -121,7 +121,7 @@ def read_frame_labels(folder: str | Path, name: str, registry: ClassRegistry,
             raise FileNotFoundError(f"{paths[key]}: missing for frame {name!r} (every frame "
                                     f"needs <name>.instance.png and <name>.json)")
     inst = _read_label_png(paths["instance"], hw, "instance map")
-    ids, classes, scores = _read_instances(paths["json"], registry)
+    ids, classes, scores = read_instances(paths["json"], registry)
     present = np.unique(inst[inst > 0])
     missing = np.setdiff1d(present, ids)
     if missing.size:
