@@ -1,8 +1,6 @@
 """Simulated sensor: depth noise / quantisation / dropout, RGB noise and exposure, pose drift,
 `clean` is exact, and the exact poses and depth never reach training."""
 
-import json
-
 import numpy as np
 import pytest
 from scipy import ndimage
