@@ -105,3 +105,29 @@ def test_rerun_starts_a_stage_over_but_a_killed_stage_resumes(tmp_path, monkeypa
     config.pipeline.rerun = "association"
     pipeline.run(config, log=lambda m: None)
     assert not seen["association"] and not seen["stage2"]  # both started over
+
+
+def _benchmark_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "benchmark_quality.py"
+    spec = importlib.util.spec_from_file_location("benchmark_quality", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_collects_a_run_and_summarizes_seeds(smoke_run):
+    bench = _benchmark_module()
+    entry = bench.collect(smoke_run[0])
+    for key in ("pq_s", "miou", "mcov", "chamfer_l1_cm", "time_total", "input_raw_miou",
+                "input_corrected_miou"):
+        assert key in entry and np.isfinite(entry[key]), key
+    assert 0 <= entry["input_raw_miou"] <= 100
+    shifted = {k: v + 2.0 for k, v in entry.items()}
+    table = bench.summarize({0: entry, 1: shifted})
+    assert table["miou"]["mean"] == pytest.approx(entry["miou"] + 1.0)
+    assert table["miou"]["std"] == pytest.approx(np.sqrt(2.0))  # sample std of x, x + 2
+    md = bench.markdown({"room": table}, "honest", [0, 1])
+    assert "| mIoU (path views) (%) |" in md and "± 1.4" in md
