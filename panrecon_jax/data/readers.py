@@ -394,14 +394,17 @@ def stack_problems(stack, what: str) -> tuple[dict[str, list[Path]], list[str]]:
         sizes.setdefault(h.hw, []).append(path)
     if len(sizes) > 1:
         common = max(sizes, key=lambda hw: len(sizes[hw]))
+        flagged = {p for paths in problems.values() for p in paths}
         for hw, paths in sizes.items():
-            if hw != common:
+            odd = [p for p in paths if p not in flagged]
+            if hw != common and odd:
                 problems.setdefault(f"{what} frame is {hw[1]}x{hw[0]} but the other {what} "
-                                    f"frames are {common[1]}x{common[0]}", []).extend(paths)
+                                    f"frames are {common[1]}x{common[0]}", []).extend(odd)
     frame_hw = tuple(stack.shape[1:3])
     flagged = {p for paths in problems.values() for p in paths}
     for hw, paths in sizes.items():
         if hw != frame_hw and not flagged.intersection(paths):
+            k_note = "; the depth camera's K is used" if what == "colour" else ""
             notes.append(f"{what}: {len(paths)} frames of {hw[1]}x{hw[0]} are resized to the "
-                         f"depth size {frame_hw[1]}x{frame_hw[0]}; the depth camera's K is used")
+                         f"depth size {frame_hw[1]}x{frame_hw[0]}{k_note}")
     return problems, notes

@@ -167,8 +167,9 @@ class Scene:
         dets = np.linalg.det(self.K)
         bad = np.flatnonzero(~np.isfinite(dets) | (np.abs(dets) < 1e-12))
         if bad.size:
-            raise ValueError(f"{self._where()}: K is not invertible for frames "
-                             f"{[self.names[i] for i in bad[:10]]}")
+            raise ValueError(f"{self._where()}: K is not invertible (a zero focal length?) for "
+                             f"{bad.size} frames {[self.names[i] for i in bad[:10]]}; check the "
+                             f"intrinsics")
         for label, stack in (("semantic", self.semantic), ("instance", self.instance)):
             if stack is not None and tuple(stack.shape) != ds:
                 raise ValueError(f"{self._where()}: {label} labels must be {ds}, got {stack.shape}")
