@@ -2,8 +2,8 @@
 
 `pipeline.checked_run` calls `config_problems` (no file is read) and then, when some stage
 will run, `input_problems`: the scene loads, every frame file is sound, the split leaves
-frames to train and test on, and the perception inputs (precomputed masks and features, model files) exist and
-fit the frames and the prompt list. Stage 1 needs no labels but runs first, so the masks are
+frames to train and test on, and the perception inputs (precomputed masks and features,
+model files) exist and fit the frames and the prompt list. Stage 1 needs no labels but runs first, so the masks are
 checked here, not after 10 minutes of training. Every problem found goes into one
 `UserInputError`, one line each, naming the file or config key and what was expected.
 
@@ -18,7 +18,6 @@ them). Feature files are read by their .npy header only.
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
