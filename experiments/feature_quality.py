@@ -13,7 +13,7 @@ each as accuracy over cells, balanced accuracy (mean of the per-class recalls: t
 classes do not dominate) and, for the logistic probe, recall per class (mean over seeds).
 Baselines on the same cells: `majority` (always the most frequent training class) and the
 `rgb_mean` feature set (the cell's mean RGB, 3-d). Prints one JSON object: `summary` (mean /
-std over seeds) and `per_seed` (with each backend's milliseconds per frame).
+sample std over seeds) and `per_seed` (with each backend's milliseconds per frame).
 The probe sees ground truth; the features under `simulated` never do (`oracle` does).
 """
 
@@ -111,26 +111,36 @@ def seed_result(config, seed: int, backends) -> dict:
             "test_cells": int(len(y_test)), "classes_present": int((counts > 0).sum())}
 
 
+def mean_std(values) -> dict:
+    """{'mean', 'std'} of per-seed values (sample std, ddof 1; 0 for one seed)."""
+    v = np.asarray(list(values), np.float64)
+    return {"mean": round(float(v.mean()), 4),
+            "std": round(float(v.std(ddof=1)) if len(v) > 1 else 0.0, 4)}
+
+
+def summarise(per_seed: dict, names) -> dict:
+    """Mean / std over seeds of every probe score; per-class recall averaged where present."""
+    runs = list(per_seed.values())
+    summary = {"majority": mean_std(r["accuracy"]["majority"] for r in runs)}
+    class_names = {int(k): v for k, v in runs[0]["class_names"].items()}
+    for name in names:
+        summary[name] = {probe: mean_std(r["accuracy"][name][probe] for r in runs)
+                         for probe in ("centroid", "centroid_balanced", "logistic",
+                                       "logistic_balanced")}
+        recalls = [{int(c): v for c, v in r["accuracy"][name]["logistic_recall"].items()}
+                   for r in runs]
+        summary[name]["logistic_recall"] = {
+            class_names[c]: round(float(np.mean([r[c] for r in recalls if c in r])), 3)
+            for c in sorted({c for r in recalls for c in r})}
+    return summary
+
+
 def main(argv):
     del argv
     config = _CONFIG.value
     seeds = [int(s) for s in _SEEDS.value]
     per_seed = {s: seed_result(config, s, _BACKENDS.value) for s in seeds}
-    names = ["rgb_mean", *_BACKENDS.value]
-    summary = {"majority": {k: round(float(f(np.array([r["accuracy"]["majority"]
-                                                        for r in per_seed.values()]))), 4)
-                            for k, f in (("mean", np.mean), ("std", np.std))}}
-    class_names = next(iter(per_seed.values()))["class_names"]
-    for name in names:
-        summary[name] = {}
-        for probe in ("centroid", "centroid_balanced", "logistic", "logistic_balanced"):
-            acc = np.array([r["accuracy"][name][probe] for r in per_seed.values()])
-            summary[name][probe] = {"mean": round(float(acc.mean()), 4),
-                                    "std": round(float(acc.std()), 4)}
-        recalls = [r["accuracy"][name]["logistic_recall"] for r in per_seed.values()]
-        summary[name]["logistic_recall"] = {
-            class_names[c]: round(float(np.mean([r[c] for r in recalls if c in r])), 3)
-            for c in sorted({c for r in recalls for c in r})}
+    summary = summarise(per_seed, ["rgb_mean", *_BACKENDS.value])
     print(json.dumps({"config": config.name, "frames": _FRAMES.value, "seeds": seeds,
                       "test_every": int(config.data.test_every),
                       "frame_hw": [int(config.data.synthetic.height),

@@ -91,8 +91,6 @@ def cell_descriptor(rgb: np.ndarray, patch: int = DINO_PATCH) -> np.ndarray:
                            texture[..., :n_orient].reshape(*pooled.shape[:2], -1) / ENERGY_SCALE,
                            texture[..., n_orient] / LOG_SCALE], -1)
     context = cv2.blur(desc, (3, 3), borderType=cv2.BORDER_REFLECT)
-    if context.ndim == 2:  # OpenCV drops a unit channel axis; never here, but keep [h, w, c]
-        context = context[..., None]
     return np.concatenate([desc, context], -1).astype(np.float32)
 
 
