@@ -52,9 +52,9 @@ knob changes only what it controls.
 Preset values live in `PRESETS`; a config value >= 0 in config.perception.simulated
 overrides the preset's (-1 = use the preset). Calibration (raw per-frame labels vs GT on the
 default 100-frame synthetic room at persistence 0.5, frame-averaged mIoU over seeds 0-2,
-`experiments/perception_quality.py`, README "Simulated preset quality"): easy 81.9 ± 6.8,
-realistic 63.0 ± 8.8 (target 55-65, Grounded-SAM on ScanNet), hard 39.5 ± 10.9; realistic at
-persistence 0: 64.6 ± 2.8, at 1: 58.5 ± 13.8 (same marginal rates, more spread over seeds).
+`experiments/perception_quality.py`, README "Simulated preset quality"): easy 82.4 ± 7.2,
+realistic 63.1 ± 9.2 (target 55-65, Grounded-SAM on ScanNet), hard 39.3 ± 11.6; realistic at
+persistence 0: 64.4 ± 3.2, at 1: 58.3 ± 14.5 (same marginal rates, more spread over seeds).
 Knob values were set by hand between measurements; nothing in the model reads a metric.
 """
 
