@@ -160,7 +160,7 @@ class Habit:
 
 
 class DetectorDraws:
-    """The model's randomness: habits from (seed, object key), frame draws from (seed, frame, key)."""
+    """The model's randomness: habits from (seed, object key), frames' from (seed, frame, key)."""
 
     def __init__(self, seed: int, num_classes: int):
         self.seed, self.num_classes = int(seed), int(num_classes)
@@ -566,7 +566,7 @@ class SimulatedMasks:
         return self.remap[gt_sem], np.asarray(self.scene.instance[index], np.int64)
 
     def view(self, index: int, inst: np.ndarray) -> FrameView:
-        """Depth, unoccluded footprints and anchored hallucinations of frame `index` (exact pose)."""
+        """Depth, unoccluded footprints and anchored hallucinations of frame `index`."""
         footprint = None
         if self.footprints is not None:
             ids = np.unique(inst[inst > 0])
