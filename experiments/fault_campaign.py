@@ -43,10 +43,11 @@ sys.path.insert(0, str(REPO))
 from panrecon_jax import workdir as wd  # noqa: E402
 
 STAGES = ("stage1", "perception", "association", "stage2", "export", "eval")  # pipeline.STAGES
-# files whose bytes carry timings, a pid or the workdir path: not compared
-VOLATILE = ("config.json", ".lock", "eval/timings.json", "eval/report.md", "association/meta.json",
-            "export/done.json")
+# files whose bytes carry timings or the workdir path: not compared (a JSON elsewhere is
+# compared without its timing keys, TIMING_KEYS)
+VOLATILE = ("config.json", "eval/timings.json", "eval/report.md")
 VOLATILE_NAMES = ("stage.json", "metrics.jsonl")
+TIMING_KEYS = ("timings", "seconds")  # and keys starting with "time_"
 # what a trial may truncate, by workdir-relative path
 CORRUPTIBLE = {"checkpoint": lambda rel: rel.endswith(".state.msgpack"),
                "perception_png": lambda rel: rel.startswith("perception/")
@@ -126,14 +127,45 @@ def output_files(workdir: Path, *, volatile: bool = True) -> dict[str, Path]:
     return out
 
 
+def _newest_checkpoints_only(files: dict[str, Path]) -> dict[str, Path]:
+    """Drop all checkpoint files but each stage's newest, and ckpt/meta.json: a slow call may
+    add a wall-time checkpoint (train.ckpt_every_s), which changes which older ones are kept."""
+    newest = {}
+    for rel in files:
+        if rel.endswith(".state.msgpack"):
+            folder = rel.rsplit("/", 1)[0]
+            newest[folder] = max(newest.get(folder, rel), rel)
+    return {rel: p for rel, p in files.items() if not (
+        "/ckpt/" in f"/{rel}" and rel not in newest.values())}
+
+
 def compare_workdirs(reference: Path, trial: Path) -> list[str]:
     """The differences of trial's outputs from reference's ([] = identical bytes everywhere)."""
-    ref, got = output_files(reference), output_files(trial)
+    ref = _newest_checkpoints_only(output_files(reference))
+    got = _newest_checkpoints_only(output_files(trial))
     diffs = [f"missing {k}" for k in ref if k not in got]
     diffs += [f"extra {k}" for k in got if k not in ref]
-    diffs += [f"differs {k}" for k in ref if k in got
-              and ref[k].read_bytes() != got[k].read_bytes()]
+    diffs += [f"differs {k}" for k in ref if k in got and not _same(ref[k], got[k])]
     return diffs
+
+
+def _same(a: Path, b: Path) -> bool:
+    """Equal bytes, or for JSON equal content once timing keys are dropped."""
+    if a.read_bytes() == b.read_bytes():
+        return True
+    if a.suffix != ".json":
+        return False
+    try:
+        return _untimed(json.loads(a.read_text())) == _untimed(json.loads(b.read_text()))
+    except ValueError:
+        return False
+
+
+def _untimed(obj):
+    if isinstance(obj, dict):
+        return {k: _untimed(v) for k, v in obj.items()
+                if k not in TIMING_KEYS and not k.startswith("time_")}
+    return [_untimed(v) for v in obj] if isinstance(obj, list) else obj
 
 
 def corrupt_random_file(workdir: Path, rng: random.Random) -> dict | None:

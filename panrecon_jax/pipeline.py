@@ -148,7 +148,11 @@ def _write_config(run: Run) -> None:
     resolved = config_to_dict(run.config)
     path = run.path("config.json")
     if path.exists():
-        old = wd.read_json(path)
+        try:
+            old = wd.read_json(path)
+        except ValueError as e:  # only a record of the last call's config: rewritten below
+            run.log(f"  {e}: rewritten from this call's config")
+            old = resolved
         changed = sorted(k for k in resolved if old.get(k) != resolved.get(k)
                          and k not in ("pipeline", "workdir"))
         if changed:

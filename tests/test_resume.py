@@ -201,9 +201,12 @@ def test_a_complete_stage_with_a_damaged_output_is_recomputed(tmp_path, monkeypa
     assert workdir.read_json(tmp_path / "association" / "sub" / "b.json") == {"stage":
                                                                               "association"}
     (tmp_path / "stage1" / "stage.json").write_text('{"stage": "sta')  # a torn marker
+    _truncate(tmp_path / "config.json")  # a record of the last call only: rewritten
     calls.clear()
     pipeline.run(config, log=lines.append)
     assert calls == ["stage1", "perception", "association", "stage2"]
+    assert any("config.json: not valid JSON" in line and "rewritten" in line for line in lines)
+    assert workdir.read_json(tmp_path / "config.json")["name"] == "smoke"
 
 
 def _campaign():
