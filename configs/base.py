@@ -152,6 +152,7 @@ def get_config() -> ml_collections.ConfigDict:
     f.instance_hidden = 128
     f.instance_layers = 1
     f.feature_dim = 64  # distilled DINO feature (PCA dimension)
+    f.feature_propagation = True  # distil DINO features into v (False: no feature loss, the class loss trains v end to end; the paper's ablation)
     f.semantic_feature_grad = 0.0  # class-loss gradient share into v (paper: co-supervised = 1; 0 propagates, experiments/label_propagation.py) (ours)
     f.max_instances = 64  # instance slots incl. slot 0 = none
     f.init_s0 = 0.4  # xi = exp(10 s0)
@@ -208,7 +209,12 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- association ----------------
     c.association = a = ml_collections.ConfigDict()
-    a.method = "graph"  # graph | tracking
+    a.method = "graph"  # graph | tracking | linear_assignment (Panoptic Lifting) | contrastive (Contrastive Lift) | gt_boxes (REFERENCE: reads GT boxes)
+    a.class_vote = True  # class-vote correction of the 2D semantic labels (False: perception's own classes; the paper's ablation)
+    a.gt_box_min_share = 0.5  # gt_boxes reference: a mask joins the GT box holding at least this share of its depth points (ours)
+    a.contrastive_temperature = 0.1  # contrastive: temperature of the supervised-contrastive loss on unit embeddings (ours)
+    a.contrastive_min_cluster = 0.005  # contrastive: HDBSCAN min_cluster_size as a share of the clustered thing vertices (ours)
+    a.contrastive_max_points = 20000  # contrastive: at most this many thing vertices (random sample) are clustered; all take their nearest centre (ours)
     a.fh_k = 0.01  # Felzenszwalb threshold (ScanNet segmentator)
     a.fh_min_size = 20
     a.mask_cut_weight = 0.1  # + this x (share of frames whose masks cut a mesh edge) on the FH edge weights (ours; 0 = normals only, the paper; 0.03-0.5 all give room mCov 0.77-0.78)

@@ -110,9 +110,29 @@ def run_association(r) -> None:
     depth = _depth_stack(scene)
     rendered = _fallback_depth(r, scene, depth)
     result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes, r.config.association,
-                       rendered_depth=rendered)
+                       rendered_depth=rendered, gt_boxes_of=_gt_boxes(r))
     save_association(result, r.dir)
-    r.log(f"  {result.num_instances} 3D instances ({result.method}) -> {r.path('association')}")
+    what = (f"per-frame labels passed on, no 3D instances (up to {result.num_instances} masks "
+            "a frame)" if result.stats.get("per_frame_masks") is not None
+            else f"{result.num_instances} 3D instances")
+    r.log(f"  {what} ({result.method}) -> {r.path('association')}")
+
+
+def _gt_boxes(r) -> np.ndarray | None:
+    """float [B, 2, 3] m: GT thing boxes for the gt_boxes REFERENCE only (None otherwise)."""
+    if str(r.config.association.method) != "gt_boxes":
+        return None
+    from panrecon_jax.association.gt_boxes import WARNING, instance_boxes
+
+    g = r.scene.gt_mesh
+    if g is None or r.scene.classes is None or "instance" not in g.vertex_attributes:
+        raise ValueError("config.association.method='gt_boxes' needs a scene with a GT mesh "
+                         "carrying per-vertex semantic and instance ids")
+    r.log(f"  WARNING: {WARNING}")
+    sem = r.classes.remap_table(r.scene.classes)[np.asarray(g.vertex_attributes["semantic"],
+                                                            np.int64)]
+    return instance_boxes(np.asarray(g.vertices, np.float64), g.vertex_attributes["instance"],
+                          r.classes.thing_mask()[sem])[1]
 
 
 def _fallback_depth(r, scene, depth: np.ndarray) -> np.ndarray | None:
@@ -167,6 +187,7 @@ def run_export(r) -> None:
     mesh = _mesh_of(r, params)
     save_mesh_ply(mesh, r.path("stage2", "mesh.ply"))
     thing = r.classes.thing_mask()
+    params = _instances_from_head(r, params, np.asarray(mesh.vertices), thing)
     ic = _instance_class(r)
     lab = vertex_labels(params, np.asarray(mesh.vertices), r.norm, r.config.field, thing,
                         instance_class=ic)
@@ -183,10 +204,66 @@ def run_export(r) -> None:
     r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
 
 
+HEAD_INSTANCES = "instances.npz"  # export/: instances of the per-frame baselines' heads
+
+
+def _instances_from_head(r, params: dict, vertices: np.ndarray, thing: np.ndarray) -> dict:
+    """Params whose instance head gives the instances, and their class table, for the
+    baselines without 3D association (their ids come from the head, not the association).
+
+    linear_assignment: each slot's class is the majority semantic-head class of its mesh
+    vertices. contrastive: HDBSCAN clusters of the vertices' embeddings, the head folded
+    into nearest-centre scores (association/contrastive.py). Writes export/instances.npz.
+    """
+    from panrecon_jax.association.associate import PER_FRAME_METHODS
+
+    method = str(r.config.association.method)
+    if method not in PER_FRAME_METHODS:
+        return params
+    from panrecon_jax.association import contrastive, linear_assignment
+    from panrecon_jax.geometry.views import query_points
+
+    q = query_points(params, vertices, r.norm, r.config.field, labels=True)
+    if method == "linear_assignment":
+        cls = linear_assignment.slot_classes(q["semantic_logits"], q["instance_logits"], thing)
+        wd.save_npz(r.path("export", HEAD_INSTANCES), instance_class=cls)
+        r.log(f"  {int((cls > 0).sum())} instance slots in use (linear assignment)")
+        return params
+    a = r.config.association
+    centres, cls = contrastive.cluster_embeddings(
+        q["instance_logits"], np.argmax(q["semantic_logits"], -1), thing,
+        min_cluster_share=float(a.contrastive_min_cluster),
+        max_points=int(a.contrastive_max_points), seed=int(r.config.seed))
+    wd.save_npz(r.path("export", HEAD_INSTANCES), instance_class=cls, centres=centres)
+    r.log(f"  {centres.shape[0]} HDBSCAN clusters of the instance embeddings (contrastive)")
+    return _fold(params, centres)
+
+
+def _fold(params: dict, centres: np.ndarray) -> dict:
+    from panrecon_jax.association.contrastive import fold_centres
+
+    return {**params, "instance": fold_centres(params["instance"], centres)}
+
+
+def _final_params(r) -> dict:
+    """Stage-2 params as export used them (contrastive: the head folded onto its clusters)."""
+    from panrecon_jax.train import loop
+
+    params = loop.load_params(r.config, 2, r.path("stage2"))
+    if str(r.config.association.method) == "contrastive":
+        params = _fold(params, wd.load_npz(r.path("export", HEAD_INSTANCES))["centres"])
+    return params
+
+
 def _instance_class(r) -> np.ndarray | None:
-    """int [N + 1]: the association's class of every global id, if outputs are fused by it."""
+    """int [N + 1]: the association's class of every global id, if outputs are fused by it
+    (the per-frame baselines: the table export derived from their head, _instances_from_head)."""
     if not bool(r.config.export.consistent_panoptic):
         return None
+    from panrecon_jax.association.associate import PER_FRAME_METHODS
+
+    if str(r.config.association.method) in PER_FRAME_METHODS:
+        return np.asarray(wd.load_npz(r.path("export", HEAD_INSTANCES))["instance_class"])
     return np.asarray(np.load(r.path("association", "vertices.npz"))["instance_class"])
 
 
@@ -282,16 +359,19 @@ def run_eval(r) -> None:
     from panrecon_jax.export.figures import up_from_cameras
     from panrecon_jax.export.meshes import read_labelled_ply
     from panrecon_jax.export.report import make_figures, write_report
-    from panrecon_jax.train import loop
 
     protocol = str(r.config.eval.protocol)
     thing = r.classes.thing_mask()
-    params = loop.load_params(r.config, 2, r.path("stage2"))
+    params = _final_params(r)
     ply = read_labelled_ply(r.path("export", "panoptic_mesh.ply"))
     import trimesh
 
     mesh = trimesh.Trimesh(ply["vertices"], ply["faces"], process=False)
-    metrics: dict = {"protocol": protocol, "render": str(r.config.eval.render)}
+    method = str(r.config.association.method)
+    metrics: dict = {"protocol": protocol, "render": str(r.config.eval.render),
+                     # gt_boxes reads GT boxes: a reference, never a method's number
+                     "association_method": method + (" (REFERENCE: GT boxes)"
+                                                     if method == "gt_boxes" else "")}
     details: dict = {}
     geo = _mesh_metrics(r, mesh)
     if geo is not None:

@@ -9,7 +9,10 @@ renumbered 1..N by decreasing vertex count. The per-vertex output (`node_output`
 frames (the graph decides the ids, the masks the extent: thin parts that the clusters cut
 off, e.g. chair legs, come back), "clusters" the graph clusters themselves. The tracking
 baseline (association/tracking.py) ends with the same kind of vote, per vertex, so the two
-differ only in how they associate. Both return the same `AssociationResult`.
+differ only in how they associate; so does the gt_boxes REFERENCE (association/gt_boxes.py,
+reads ground truth). linear_assignment and contrastive (association/linear_assignment.py)
+do no 3D association: they pass perception's per-frame labels to stage 2. All return the
+same `AssociationResult`.
 """
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ from typing import Sequence
 
 import numpy as np
 
-from panrecon_jax.association import graph, matching, superfaces, tracking, visibility
+from panrecon_jax.association import (graph, gt_boxes, linear_assignment, matching, superfaces,
+                                      tracking, visibility)
 from panrecon_jax.perception.labels import FrameLabels
 
-METHODS = ("graph", "tracking")
+METHODS = ("graph", "tracking", "linear_assignment", "contrastive", "gt_boxes")
+PER_FRAME_METHODS = ("linear_assignment", "contrastive")  # stage 2 reads per-frame ids
 NODE_OUTPUTS = ("vote", "clusters")
 
 
@@ -68,7 +73,7 @@ def _check_inputs(vertices, K, c2w, depth, labels, rendered_depth):
 
 
 def _finish(unit_instance, mask_instance, mask_frame, mask_local, mask_class, mask_score,
-            weight, labels, thing):
+            weight, labels, thing, class_vote=True):
     """Keep the ids some mask took, renumber them 1..N by decreasing size (`weight` [units]
     sums per id, ties by old id), vote their classes and rewrite the frames."""
     unit_instance = np.asarray(unit_instance, np.int64)
@@ -85,18 +90,20 @@ def _finish(unit_instance, mask_instance, mask_frame, mask_local, mask_class, ma
     cls = matching.instance_classes(mask_new, mask_class, mask_score, num_instances=old.size,
                                     num_classes=thing.shape[0])
     associated, ignore = matching.relabel_frames(labels, mask_frame, mask_local, mask_new,
-                                                 mask_score, cls)
+                                                 mask_score, cls, class_vote=class_vote)
     return inst, cls, associated, ignore
 
 
 def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[FrameLabels],
-              classes, config_assoc, *, rendered_depth=None) -> AssociationResult:
+              classes, config_assoc, *, rendered_depth=None,
+              gt_boxes_of: np.ndarray | None = None) -> AssociationResult:
     """Give every mesh vertex a 3D instance and class, and every frame global ids.
 
     mesh: trimesh.Trimesh in world metres; K float [N, 3, 3]; c2w float [N, 4, 4] OpenCV
     camera-to-world; depth float32 [N, H, W] m (0 = none; array or lazy stack); labels: N
     FrameLabels [H, W]; classes: ClassRegistry; config_assoc: config.association;
-    rendered_depth: optional float32 [N, H, W] m used where depth has holes.
+    rendered_depth: optional float32 [N, H, W] m used where depth has holes; gt_boxes_of:
+    float [B, 2, 3] m, min / max corners of the GT things' boxes (gt_boxes reference only).
     """
     method = str(config_assoc.method)
     if method not in METHODS:
@@ -118,16 +125,34 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     stats: dict = {"method": method, "vertices": int(vertices.shape[0]), "frames": len(labels)}
     t0 = time.perf_counter()
 
-    if method == "tracking":
-        mf, ml, mc, ms, mi = tracking.track(K, c2w, depth, labels, thing, tol=tol,
-                                            match_iou=float(config_assoc.match_iou),
-                                            stride=stride, rendered_depth=rendered_depth)
+    class_vote = bool(config_assoc.class_vote)
+    if method in PER_FRAME_METHODS:
+        associated, ignore, top = linear_assignment.per_frame_labels(labels, thing)
+        stats.update(per_frame_masks=int(top), time_total_s=time.perf_counter() - t0)
+        nv = vertices.shape[0]
+        return AssociationResult(method, np.zeros(nv, np.int32), np.zeros(nv, np.int32),
+                                 np.zeros(top + 1, np.int32), associated, ignore, vertices,
+                                 faces, stats=stats)
+    if method in ("tracking", "gt_boxes"):
+        if method == "tracking":
+            mf, ml, mc, ms, mi = tracking.track(K, c2w, depth, labels, thing, tol=tol,
+                                                match_iou=float(config_assoc.match_iou),
+                                                stride=stride, rendered_depth=rendered_depth)
+        else:
+            if gt_boxes_of is None:
+                raise ValueError("config.association.method='gt_boxes' needs the scene's GT "
+                                 "mesh with per-vertex instances (a synthetic or labelled scene)")
+            mf, ml, mc, ms, mi = gt_boxes.assign_masks(
+                K, c2w, depth, labels, thing, np.asarray(gt_boxes_of, np.float64),
+                min_share=float(config_assoc.gt_box_min_share), stride=stride,
+                rendered_depth=rendered_depth)
         stats["time_track_s"] = time.perf_counter() - t0
         vinst, sem_counts = tracking.vertex_votes(
             vertices, K, c2w, depth, labels, mf, ml, mi, tol=tol,
             min_member_ratio=float(config_assoc.min_member_ratio),
             num_classes=thing.shape[0], stride=stride, rendered_depth=rendered_depth)
-        inst, cls, associated, ignore = _finish(vinst, mi, mf, ml, mc, ms, None, labels, thing)
+        inst, cls, associated, ignore = _finish(vinst, mi, mf, ml, mc, ms, None, labels, thing,
+                                                class_vote)
         vclass = np.where(inst > 0, cls[inst], matching.stuff_class(sem_counts, thing))
         stats.update(masks=int(mf.size), tracks=int(mi.max(initial=0)),
                      instances=int(cls.shape[0] - 1), time_total_s=time.perf_counter() - t0)
@@ -172,7 +197,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
                                         min_share=float(config_assoc.vote_min_share))
     node_new, cls, associated, ignore = _finish(
         node_inst, mask_inst, obs.mask_frame, obs.mask_local, obs.mask_class,
-        obs.mask_score, seg_size.astype(np.float64), labels, thing)
+        obs.mask_score, seg_size.astype(np.float64), labels, thing, class_vote)
     node_class = np.where(node_new > 0, cls[node_new],
                           matching.stuff_class(obs.node_semantic, thing))
     stats["time_graph_match_s"] = time.perf_counter() - t1

@@ -118,10 +118,12 @@ def instance_classes(mask_instance: np.ndarray, mask_class: np.ndarray, mask_sco
 
 def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
                    mask_local: np.ndarray, mask_instance: np.ndarray, mask_score: np.ndarray,
-                   instance_class: np.ndarray) -> tuple[list[FrameLabels], list[np.ndarray]]:
+                   instance_class: np.ndarray, *, class_vote: bool = True
+                   ) -> tuple[list[FrameLabels], list[np.ndarray]]:
     """Frames with global instance ids and corrected semantics, and their ignore masks.
 
-    Matched masks take their 3D instance's id and class; unmatched thing masks keep their
+    Matched masks take their 3D instance's id and class (class_vote=False: they keep
+    perception's class, the paper's no-correction ablation); unmatched thing masks keep their
     semantic label but lose the instance (id 0) and are flagged in the ignore mask bool [H, W]
     (True: no instance loss there). instance_class: int [N + 1] of the global ids.
     """
@@ -141,7 +143,7 @@ def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
         hit = mask_instance[qs] > 0
         score[mask_instance[qs][hit]] = mask_score[qs][hit]
         inst = lut[lab.instance]
-        sem = np.where(inst > 0, instance_class[inst], lab.semantic)
+        sem = np.where((inst > 0) & class_vote, instance_class[inst], lab.semantic)
         out.append(FrameLabels(semantic=sem.astype(np.uint16), instance=inst.astype(np.uint16),
                                instance_class=cls32, instance_score=score))
         ignore.append(thing[lab.instance] & (inst == 0))

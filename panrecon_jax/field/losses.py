@@ -90,3 +90,27 @@ def cross_entropy(*, probs: jax.Array, labels: jax.Array, mask: jax.Array) -> ja
 def feature_l2(*, pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean ||V_64(x) - u_v(x)||^2 over rays; pred, target float32 [R, D]."""
     return masked_mean(jnp.sum((pred - target) ** 2, axis=-1), mask)
+
+
+def contrastive_mask_loss(*, embedding: jax.Array, mask_id: jax.Array, frame: jax.Array,
+                          mask: jax.Array, temperature: float) -> jax.Array:
+    """Supervised-contrastive loss (Khosla et al. 2020) pulling rays of one mask together and
+    pushing the masks of one frame apart (Contrastive Lift / PVLFF instance embeddings).
+
+    embedding float32 [R, D] (compared as unit vectors); mask_id int [R], unique over frames
+    (e.g. frame * 65536 + per-frame id); frame int [R]; mask [R] marks rays on a mask. Pairs
+    are formed only within a frame (ids of different frames are unrelated). Per anchor with
+    at least one positive: -mean over positives p of log softmax_a(e.e_a / temperature)[p]
+    over the other valid rays a of its frame. Mean over those anchors (0 if none).
+    """
+    e = embedding / jnp.maximum(safe_norm(embedding), 1e-6)[:, None]
+    sim = (e @ e.T) / temperature  # [R, R]
+    m = mask.astype(bool)
+    pair = m[:, None] & m[None, :] & (frame[:, None] == frame[None, :]) \
+        & ~jnp.eye(m.shape[0], dtype=bool)
+    pos = pair & (mask_id[:, None] == mask_id[None, :])
+    log_denom = jax.nn.logsumexp(jnp.where(pair, sim, -1e9), axis=1)  # finite: no NaN grads
+    n_pos = jnp.sum(pos, axis=1)
+    per = -jnp.sum(jnp.where(pos, sim - log_denom[:, None], 0.0), axis=1) \
+        / jnp.maximum(n_pos, 1)
+    return masked_mean(per, m & (n_pos > 0))

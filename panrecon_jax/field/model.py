@@ -96,7 +96,9 @@ class FieldSpec:
                 max_instances=int(cfg.max_instances), init_s0=float(cfg.init_s0),
                 sphere_init_radius=float(cfg.sphere_init_radius),
                 sphere_inside_out=bool(cfg.sphere_inside_out),
-                semantic_feature_grad=float(cfg.semantic_feature_grad),
+                # no feature propagation: the class loss trains v end to end (no distillation)
+                semantic_feature_grad=(float(cfg.semantic_feature_grad)
+                                       if bool(cfg.feature_propagation) else 1.0),
                 background=str(cfg.background),
                 label_samples=int(cfg.label_samples))
         except (AttributeError, KeyError) as e:
@@ -356,6 +358,8 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
         out["semantic"] = render.composite(w_det, jax.nn.softmax(lab["semantic_logits"], axis=-1))
         out["instance"] = render.composite(w_det, jax.nn.softmax(lab["instance_logits"], axis=-1))
         out["feature"] = render.composite(w_det, lab["feature"])
+        # the instance head's raw outputs as an embedding (contrastive baseline, train/step.py)
+        out["instance_feature"] = render.composite(w_det, lab["instance_logits"])
     return out
 
 

@@ -151,7 +151,8 @@ def bilinear_features(features: jax.Array, frame: jax.Array, u: jax.Array, v: ja
 def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, dict]:
     """`batch` rays drawn uniformly (with replacement) over all pixels of all frames.
 
-    Returns (rays, targets): targets rgb [R, 3] in [0, 1], depth [R] metres (0 = none), and
+    Returns (rays, targets): targets rgb [R, 3] in [0, 1], depth [R] metres (0 = none),
+    frame int32 [R] (the ray's frame: per-frame instance ids need it), and
     when the data has them semantic / instance int32 [R] and feature [R, D].
     """
     n, height, width = data.depth.shape
@@ -162,7 +163,8 @@ def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, di
     uv = jnp.stack([u, v], axis=-1).astype(jnp.float32)
     origin, direction = camera_rays(data.K[frame], data.c2w[frame], uv, data.center, data.scale)
     depth = data.depth[frame, v, u]
-    targets = {"rgb": data.rgb[frame, v, u].astype(jnp.float32) / 255.0, "depth": depth}
+    targets = {"rgb": data.rgb[frame, v, u].astype(jnp.float32) / 255.0, "depth": depth,
+               "frame": frame}
     if data.semantic is not None:
         targets["semantic"] = data.semantic[frame, v, u].astype(jnp.int32)
         targets["instance"] = data.instance[frame, v, u].astype(jnp.int32)

@@ -5,7 +5,11 @@ fold_in(state.key, state.step), so a resumed run draws exactly what an uninterru
 does. Learning-rate schedules run on state.step inside optax, never as Python floats.
 Stage 1: depth, SDF (near / far), eikonal, colour. Stage 2 adds semantic, instance and
 feature losses on DETACHED rendering weights (field/model.py), so labels do not bend
-geometry.
+geometry. The instance loss follows config.association.method: cross-entropy to the global
+ids (graph, tracking, gt_boxes); for linear_assignment, cross-entropy to the slots each
+batch's per-frame masks are Hungarian-matched to (scipy on the host via jax.pure_callback,
+fixed shapes: up to one mask per ray; association/linear_assignment.py); for contrastive, a
+supervised-contrastive loss on the head's outputs as an embedding (field/losses.py).
 
 SDF-loss units (field/losses.py): the field's normalised SDF is multiplied by the scene
 scale and compared in metres with b = (D - t) * |ray| (along-ray metric distance).
@@ -23,7 +27,10 @@ import json
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
+from panrecon_jax.association.associate import PER_FRAME_METHODS
+from panrecon_jax.association.linear_assignment import hungarian_slots
 from panrecon_jax.field import losses
 from panrecon_jax.field.model import FieldSpec, render_rays, sdf_and_grad
 from panrecon_jax.field.rays import metres_per_t
@@ -61,6 +68,8 @@ class StepSpec:
     train_json: str  # the whole train group, so the optimiser matches the config exactly
     total_steps: int
     devices: int = 1  # config.train.devices resolved: > 1 shards the rays (train/parallel.py)
+    instance_loss: str = "global"  # global | linear_assignment | contrastive (module docstring)
+    contrastive_temperature: float = 0.1
 
     @classmethod
     def from_config(cls, config, stage: int) -> "StepSpec":
@@ -70,14 +79,20 @@ class StepSpec:
         missing = [k for k in LOSS_KEYS if k not in t.weights]
         if missing:
             raise ValueError(f"config.train.weights lacks {missing}")
+        weights = {k: float(v) for k, v in t.weights.items()}
+        if not bool(config.field.feature_propagation):  # the ablation: no distillation
+            weights["feature"] = 0.0
+        method = str(config.association.method)
         return cls(field=FieldSpec.from_config(config.field), stage=stage,
                    batch_rays=int(t.batch_rays), eikonal_samples=int(t.eikonal_samples),
                    sdf_tau_m=float(config.field.sdf_tau_m), sdf_beta=float(config.field.sdf_beta),
-                   weights=tuple(sorted((k, float(v)) for k, v in t.weights.items())),
+                   weights=tuple(sorted(weights.items())),
                    train_json=json.dumps({k: v for k, v in t.to_dict().items()
                                           if k not in LOOP_ONLY_KEYS}, sort_keys=True, default=str),
                    total_steps=total_steps(config, stage),
-                   devices=parallel.num_devices(config))
+                   devices=parallel.num_devices(config),
+                   instance_loss=method if method in PER_FRAME_METHODS else "global",
+                   contrastive_temperature=float(config.association.contrastive_temperature))
 
 
 def instance_targets(semantic: jax.Array, instance: jax.Array,
@@ -91,6 +106,61 @@ def instance_targets(semantic: jax.Array, instance: jax.Array,
     known = semantic > 0
     thing = is_thing[semantic]
     return jnp.where(thing, instance, 0), known & (~thing | (instance > 0))
+
+
+FRAME_KEY = 65536  # mask key = frame * FRAME_KEY + per-frame id (uint16 ids; int32 keys)
+
+
+def per_frame_mask_keys(semantic: jax.Array, instance: jax.Array, frame: jax.Array,
+                        is_thing: jax.Array) -> jax.Array:
+    """int32 [R]: a key unique to the ray's (frame, per-frame thing mask), -1 off thing masks."""
+    on = is_thing[semantic] & (instance > 0)
+    return jnp.where(on, frame * FRAME_KEY + instance, -1).astype(jnp.int32)
+
+
+def matched_instance_targets(probs: jax.Array, semantic: jax.Array, instance: jax.Array,
+                             frame: jax.Array, is_thing: jax.Array
+                             ) -> tuple[jax.Array, jax.Array]:
+    """(slot int32 [R], mask bool [R]) of Panoptic Lifting's instance loss on per-frame ids.
+
+    probs float32 [R, I] composited slot probabilities (the matching sees them detached);
+    semantic, instance (per-frame ids), frame int [R]. Each mask's cost for slot i is -mean
+    p_i over its rays; masks are matched one-to-one per frame (hungarian_slots, on the host).
+    Stuff rays target slot 0 like instance_targets; thing rays their mask's slot.
+    """
+    r = probs.shape[0]
+    key = per_frame_mask_keys(semantic, instance, frame, is_thing)
+    uniq, inv = jnp.unique(key, size=r, fill_value=-1, return_inverse=True)
+    inv = inv.reshape(-1)
+    p = jax.lax.stop_gradient(probs)
+    sums = jax.ops.segment_sum(p, inv, num_segments=r)
+    counts = jax.ops.segment_sum(jnp.ones((r,), p.dtype), inv, num_segments=r)
+    cost = -sums / jnp.maximum(counts, 1.0)[:, None]
+    slots = jax.pure_callback(
+        lambda c, f, v: hungarian_slots(c, f, v).astype(np.int32),
+        jax.ShapeDtypeStruct((r,), jnp.int32), cost, uniq // FRAME_KEY, uniq >= 0)
+    ray_slot = slots[inv]
+    on = key >= 0
+    thing = is_thing[semantic]
+    known = semantic > 0
+    return (jnp.where(on, ray_slot, 0),
+            known & (~thing | (on & (ray_slot > 0))))
+
+
+def _instance_term(out: dict, tgt: dict, data: DeviceData, spec: StepSpec) -> jax.Array:
+    """The instance loss of spec.instance_loss (module docstring)."""
+    sem = tgt["semantic"]
+    if spec.instance_loss == "linear_assignment":
+        inst, inst_mask = matched_instance_targets(out["instance"], sem, tgt["instance"],
+                                                   tgt["frame"], data.is_thing)
+    elif spec.instance_loss == "contrastive":
+        key = per_frame_mask_keys(sem, tgt["instance"], tgt["frame"], data.is_thing)
+        return losses.contrastive_mask_loss(embedding=out["instance_feature"], mask_id=key,
+                                            frame=tgt["frame"], mask=key >= 0,
+                                            temperature=spec.contrastive_temperature)
+    else:
+        inst, inst_mask = instance_targets(sem, tgt["instance"], data.is_thing)
+    return losses.cross_entropy(probs=out["instance"], labels=inst, mask=inst_mask)
 
 
 def _loss_terms(params: dict, data: DeviceData, key: jax.Array, spec: StepSpec) -> dict:
@@ -117,9 +187,7 @@ def _loss_terms(params: dict, data: DeviceData, key: jax.Array, spec: StepSpec) 
     if labels:
         sem = tgt["semantic"]
         terms["semantic"] = losses.cross_entropy(probs=out["semantic"], labels=sem, mask=sem > 0)
-        inst, inst_mask = instance_targets(sem, tgt["instance"], data.is_thing)
-        terms["instance"] = losses.cross_entropy(probs=out["instance"], labels=inst,
-                                                 mask=inst_mask)
+        terms["instance"] = _instance_term(out, tgt, data, spec)
         if "feature" in tgt:
             terms["feature"] = losses.feature_l2(pred=out["feature"], target=tgt["feature"],
                                                  mask=ones)
