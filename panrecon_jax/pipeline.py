@@ -67,7 +67,8 @@ class Run:
                 return SceneNorm.from_json(wd.read_json(path))
             except (ValueError, KeyError, TypeError) as e:  # a pure function of the scene
                 self.log(f"  {path} is unreadable ({e}): recomputed from the scene")
-        norm = self.scene.normalization()
+        # the training frames alone bound the field: held-out views must not shape it
+        norm = self.scene.select(self.split[0]).normalization()
         wd.write_json(path, norm.to_json())
         return norm
 

@@ -292,26 +292,44 @@ def test_a_merged_pair_is_merged_in_every_view_at_persistence_1():
 
 
 def test_scores_are_independent_of_mask_quality_and_class_correctness():
-    """The same objects get the same scores whatever the masks and classes come out as."""
+    """A score is the object's belief and the emitted mask's size: no GT quality, no class check.
+
+    Switching confusion on changes classes only, so scores stay identical; with boundary
+    noise and bleed every score is belief_score of the object's draws and the EMITTED mask's
+    area and border cut, so nothing about the true region (its IoU with the mask) enters.
+    """
+    from panrecon_jax.perception.simulated_masks import (THING, _FrameDraw, _touches_border,
+                                                         belief_score)
+
     registry = class_registry(toy_config())
     sem, inst = object_grid(registry, "cabinet")
     clean = quiet(score_noise=0.6, persistence=0.5)
-    noisy = dict(clean, confusion=1.0, boundary_px=4.0, jagged=0.5, bleed=1.0)
-    wrong_scores = []
+    confused = dict(clean, confusion=1.0)
+    noisy = dict(confused, boundary_px=4.0, jagged=0.5, bleed=1.0)
+    wrong_scores, checked = [], 0
     for f in range(5):
         by_object = []
-        for params in (clean, noisy):
+        for params in (clean, confused, noisy):
+            draws = DetectorDraws(0, registry.num_classes)
             scores = {}
-            for d in simulate_detections(sem, inst, registry, params,
-                                         DetectorDraws(0, registry.num_classes), f):
+            for d in simulate_detections(sem, inst, registry, params, draws, f):
                 thing = registry.classes[d.class_id - 1].thing
                 k = int(np.bincount(inst[d.mask], minlength=2)[1:].argmax()) + 1 if thing else 0
                 scores[k] = d.score
-                if params is noisy and d.class_id != registry.id_of("cabinet"):
+                if params is not clean and d.class_id != registry.id_of("cabinet"):
                     wrong_scores.append(d.score)
+                if params is noisy and thing:  # recompute it from the emitted mask alone
+                    key = (THING, k)
+                    draw = _FrameDraw(draws.habit(key), draws.frame(f, key),
+                                      params["persistence"])
+                    expect = belief_score(draw.confidence, draw.noise, d.mask.mean(),
+                                          _touches_border(d.mask), params["score_noise"])
+                    assert d.score == pytest.approx(expect, abs=1e-12)
+                    checked += 1
             by_object.append(scores)
-        assert by_object[0] == by_object[1]
+        assert by_object[0] == by_object[1]  # a wrong class does not change a score
     assert max(wrong_scores) > 0.8  # confidently wrong classes happen
+    assert checked > 0
 
 
 def test_persistence_0_ignores_the_object_habits():

@@ -44,7 +44,8 @@ per frame).
 Scores are the detector's belief, never the truth: logit = SCORE_OBJECT * confidence (the
 object's latent normal mixed with a per-frame normal, correlation p across frames) +
 `score_noise` * normal + SCORE_SIZE * (log10(area share) + 2) - SCORE_BORDER * [cut by the
-border], area and cut of the object's true visible region. Nothing in a score comes from the
+border], area and cut of the emitted mask (what the detector outputs, after bleed, splits and
+boundary noise; never the true region). Nothing in a score comes from the
 mask's IoU with GT or from whether its class is right, so confidently wrong classes happen.
 Every per-frame draw of an object comes from its own generator (seed, frame, key), so a
 knob changes only what it controls.
@@ -414,10 +415,11 @@ def simulate_detections(sem: np.ndarray, inst: np.ndarray, registry: ClassRegist
         over = region.is_thing and draw.fires("over_seg", params["over_seg"])
         pieces = _split(mask, draw.rng) if over else [mask]
         radius = _radius(draw.u[MODE["boundary"]], params, hw[0])
-        score = belief_score(draw.confidence, draw.noise, area, border, params["score_noise"])
         for piece in pieces:
             noisy = _noisy_boundary(piece, radius, params["jagged"], draw.rng)
-            if noisy.any():
+            if noisy.any():  # the score sees the emitted mask, never the true region
+                score = belief_score(draw.confidence, draw.noise, noisy.sum() / npx,
+                                     _touches_border(noisy), params["score_noise"])
                 dets.append(Detection(noisy, label, score, registry.names[label - 1]))
     for mask, cls, k in view.hallucinations or ():
         draw = _FrameDraw(draws.habit((ANCHOR, k)), draws.frame(frame, (ANCHOR, k)), p)
