@@ -103,8 +103,9 @@ def write_nerfstudio(scene: Scene, folder: Path, *, npy: bool = False) -> Path:
     (folder / "depth").mkdir()
     K = scene.K[0]
     h, w = scene.height, scene.width
-    cam = {"fl_x": 2 * K[0, 0], "fl_y": 2 * K[1, 1], "cx": 2 * K[0, 2] + 0.5,
-           "cy": 2 * K[1, 2] + 0.5, "w": 2 * w, "h": 2 * h}
+    # 2x the depth size (centres scale as (c + 0.5) * 2 - 0.5), then nerfstudio's +0.5 centres
+    cam = {"fl_x": 2 * K[0, 0], "fl_y": 2 * K[1, 1], "cx": 2 * K[0, 2] + 0.5 + 0.5,
+           "cy": 2 * K[1, 2] + 0.5 + 0.5, "w": 2 * w, "h": 2 * h}
     flip = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL (its own inverse)
     frames = []
     for i in reversed(range(scene.num_frames)):

@@ -2,7 +2,8 @@
 
 Folder layout:
   transforms.json    {"fl_x", "fl_y", "cx", "cy", "w", "h"  (global, or per frame),
-                      "depth_unit_scale_factor": metres per raw depth unit (default 1e-3),
+                      "depth_unit_scale_factor": metres per raw depth unit (default 1e-3;
+                       nerfstudio's dataparser option of that name, read here from the file),
                       "frames": [{"file_path": "images/frame_00001.png",
                                   "depth_file_path": "depth/frame_00001.png",
                                   "transform_matrix": 4x4 camera-to-world}, ...]}
@@ -10,7 +11,9 @@ Folder layout:
   float .npy, raw units times depth_unit_scale_factor = metres, 0 = none
 `transform_matrix` uses OpenGL camera axes (x right, y up, z backward); we flip the camera's
 y and z axes to get OpenCV axes. The Scene is at the depth resolution: colour is resized
-to it and K (given for the w x h colour images) scaled. Frames are sorted by file_path (as
+to it and K (given for the w x h colour images) scaled. nerfstudio (like COLMAP) puts pixel
+centres at +0.5 (the corner convention), ours at integers (docs/conventions.md), so cx and cy
+are shifted by -0.5 on load. Frames are sorted by file_path (as
 nerfstudio does) and named by the colour file's stem.
 """
 
@@ -29,6 +32,7 @@ from panrecon_jax.data.scene import LazyFrames, Scene
 from panrecon_jax.workdir import read_json
 
 DEPTH_UNIT_SCALE = 1e-3  # nerfstudio's default depth_unit_scale_factor (millimetre PNGs)
+PIXEL_CENTRE_OFFSET = 0.5  # nerfstudio's pixel centres sit at (i + 0.5, j + 0.5)
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])  # right-multiplied: flips camera y and z
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy")
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -68,6 +72,7 @@ def _frame_intrinsics(meta: dict, frame: dict, path: Path, k: int) -> tuple[np.n
                          f"neither per frame nor global")
     K = readers.intrinsics_matrix([values[key] for key in _INTRINSIC_KEYS],
                                   what=f"{path} frame {k}")
+    K[:2, 2] -= PIXEL_CENTRE_OFFSET  # corner convention -> integer pixel centres
     hw = (int(values["h"]), int(values["w"])) if values["w"] and values["h"] else None
     return K, hw
 

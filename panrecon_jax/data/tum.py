@@ -32,6 +32,7 @@ DEPTH_SCALE = 5000.0  # TUM depth PNG units per metre
 CAMERAS = {"1": (517.3, 516.5, 318.6, 255.3), "2": (520.9, 521.0, 325.1, 249.7),
            "3": (535.4, 539.2, 320.1, 247.6)}
 ROS_DEFAULT = (525.0, 525.0, 319.5, 239.5)
+DISTORTED = ("1", "2")  # cameras whose published distortion coefficients are non-zero
 _CAMERA_IN_NAME = re.compile(r"(?:freiburg|fr)([123])(?![0-9])")
 
 
@@ -118,6 +119,10 @@ def tum_intrinsics(folder: Path, intrinsics: Sequence[float]) -> np.ndarray:
         return readers.intrinsics_matrix(intrinsics, what="config.data.intrinsics")
     found = _CAMERA_IN_NAME.search(folder.resolve().name.lower())
     if found:
+        if found.group(1) in DISTORTED:
+            warnings.warn(f"{folder}: freiburg{found.group(1)} images have lens distortion "
+                          f"(published coefficients non-zero) and it is not modelled here: "
+                          f"undistort the images first for best geometry", stacklevel=3)
         return readers.intrinsics_matrix(CAMERAS[found.group(1)], what=str(folder))
     warnings.warn(f"{folder}: the folder name names no TUM camera (freiburg1/2/3 or fr1/2/3); "
                   f"using the ROS default intrinsics {ROS_DEFAULT} -- set data.intrinsics = "
