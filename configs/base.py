@@ -106,9 +106,9 @@ def get_config() -> ml_collections.ConfigDict:
     # share of each failure mode that is per object (drawn once per GT object, 1 = the same
     # error in every view, 0 = independent per frame) (ours)
     p.simulated.persistence = 0.5
-    p.simulated.feature_noise = 0.6  # simulated DINOv2 noise amplitude (ours)
-    p.simulated.feature_instance = 0.3  # instance offset length vs unit class embedding (ours)
-    p.simulated.feature_similarity = 0.5  # cosine of look-alike class embeddings (ours)
+    p.simulated.feature_noise = 0.6  # oracle features only (features.backend=oracle): noise amplitude (ours)
+    p.simulated.feature_instance = 0.3  # oracle only: instance offset length vs unit class embedding (ours)
+    p.simulated.feature_similarity = 0.5  # oracle only: cosine of look-alike class embeddings (ours)
     p.precomputed = ml_collections.ConfigDict()
     p.precomputed.path = ""  # folder of <name>.instance.png / .json [/ .semantic.png / .npy]
     p.onnx = ml_collections.ConfigDict()
