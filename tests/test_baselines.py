@@ -167,3 +167,34 @@ def test_feature_propagation_switch():
     assert FieldSpec.from_config(c.field).semantic_feature_grad == 1.0
     c.association.method = "linear_assignment"
     assert StepSpec.from_config(c, 2).instance_loss == "linear_assignment"
+
+
+def test_associate_dispatch_gt_boxes_reidentifies_and_per_frame_passes_on():
+    import assoc_scenes as sc
+    from panrecon_jax.association.associate import associate
+    from panrecon_jax.config import load_config
+
+    cfg = load_config("configs/smoke.py").association
+    parts = sc.box_parts([(0.0, 0.0, 0.2)], [(0.25, 0.25, 0.2)], [sc.CHAIR])
+    c2w = np.concatenate([sc.orbit(4, span_deg=30),  # the box, then away, then back
+                          sc.orbit(4, start_deg=40, span_deg=30, target=(1.4, 1.4, 0.0)),
+                          sc.orbit(4, start_deg=100, span_deg=30)])
+    mesh, K, depth, sem, inst = sc.render(parts, c2w)
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    ref = cfg.copy_and_resolve_references()
+    ref.method = "gt_boxes"
+    with pytest.raises(ValueError, match="gt_boxes"):
+        associate(mesh, K, c2w, depth, labels, sc.CLASSES, ref)
+    box = np.array([[[-0.25, -0.25, 0.0], [0.25, 0.25, 0.4]]])
+    with pytest.warns(UserWarning, match="REFERENCE"):
+        res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, ref, gt_boxes_of=box)
+    assert res.method == "gt_boxes" and res.num_instances == 1  # the tracker makes 2 here
+    assert set(np.unique(res.associated[0].instance)) == set(np.unique(
+        res.associated[11].instance)) == {0, 1}
+    assert (res.vertex_instance == 1).any()
+    la = cfg.copy_and_resolve_references()
+    la.method = "linear_assignment"
+    per = associate(mesh, K, c2w, depth, labels, sc.CLASSES, la)
+    for a, b in zip(per.associated, labels):
+        assert (a.instance == b.instance).all() and (a.semantic == b.semantic).all()
+    assert not per.vertex_instance.any()
