@@ -55,23 +55,24 @@ CORRUPTIBLE = {"checkpoint": lambda rel: rel.endswith(".state.msgpack"),
                "json": lambda rel: rel.endswith(".json")}
 
 
-def reconstruct_cmd(config: str, workdir: Path, overrides: tuple[str, ...] = ()) -> list[str]:
-    return [sys.executable, str(REPO / "experiments" / "reconstruct.py"), "--config", config,
-            "--workdir", str(workdir), *overrides]
+def reconstruct_cmd(code: Path, config: str, workdir: Path) -> list[str]:
+    """The main job of the repository at `code` (run with cwd = code)."""
+    return [sys.executable, str(code / "experiments" / "reconstruct.py"), "--config", config,
+            "--workdir", str(workdir)]
 
 
 class Call:
     """One reconstruct.py process; kill_after(stage, seconds) SIGKILLs it inside that stage."""
 
     def __init__(self, cmd: list[str], env: dict | None = None, *,
-                 kill_stage: str | None = None, kill_delay_s: float = 0.0):
+                 kill_stage: str | None = None, kill_delay_s: float = 0.0, cwd: Path = REPO):
         self.t0 = time.monotonic()
         self.killed_by_timer = False
         self.stage_starts: dict[str, float] = {}
         self.out: list[str] = []
         self.err: list[str] = []
         self._kill = (kill_stage, kill_delay_s)
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE,
+        self.proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
         self._readers = [threading.Thread(target=self._read, args=(self.proc.stdout, self.out,
@@ -186,13 +187,13 @@ def corrupt_random_file(workdir: Path, rng: random.Random) -> dict | None:
             "truncated_to": keep}
 
 
-def run_reference(config: str, root: Path, timeout_s: float) -> dict:
+def run_reference(code: Path, config: str, root: Path, timeout_s: float) -> dict:
     """The uninterrupted run: its workdir, write sequence and per-stage start times / seconds."""
     ref = root / "reference"
     shutil.rmtree(ref, ignore_errors=True)
     log = root / "reference_writes.log"
     log.unlink(missing_ok=True)
-    call = Call(reconstruct_cmd(config, ref), {wd.WRITE_LOG_ENV: str(log)})
+    call = Call(reconstruct_cmd(code, config, ref), {wd.WRITE_LOG_ENV: str(log)}, cwd=code)
     rc = call.wait(timeout_s)
     if rc != 0:
         raise RuntimeError(f"the reference run failed (rc {rc}):\n" + "\n".join(call.err[-30:]))
@@ -231,14 +232,14 @@ def _timed_kill(ref: dict, rng: random.Random) -> dict:
     return {"how": "time", "stage": stage, "after_s": round(rng.uniform(0.0, 1.05 * span), 2)}
 
 
-def run_trial(index: int, ref: dict, config: str, root: Path, rng: random.Random, *,
-              steps: int, timeout_s: float) -> dict:
+def run_trial(index: int, ref: dict, code: Path, config: str, root: Path, rng: random.Random,
+              *, steps: int, timeout_s: float) -> dict:
     """Kill, maybe corrupt, resume until done; the outcome and what happened."""
     work = root / f"trial_{index:03d}"
     shutil.rmtree(work, ignore_errors=True)
     plan = plan_trial(index, ref, rng, steps)
     rec: dict = {"trial": index, "plan": plan, "calls": []}
-    cmd = reconstruct_cmd(config, work)
+    cmd = reconstruct_cmd(code, config, work)
 
     def call(fault: dict | None) -> Call:
         env, c, kill_stage, delay = {}, cmd, None, 0.0
@@ -248,7 +249,7 @@ def run_trial(index: int, ref: dict, config: str, root: Path, rng: random.Random
             c = cmd + [f"--config.train.debug_nan_at_step={fault['step']}"]
         elif fault:
             kill_stage, delay = fault["stage"], fault["after_s"]
-        proc = Call(c, env, kill_stage=kill_stage, kill_delay_s=delay)
+        proc = Call(c, env, kill_stage=kill_stage, kill_delay_s=delay, cwd=code)
         proc.wait(timeout_s)
         rec["calls"].append({"fault": fault and fault["how"], "rc": proc.rc,
                              "seconds": round(proc.seconds, 1),
@@ -307,24 +308,24 @@ def _nan_outcome(proc: Call, step: int) -> dict:
     return {"ok": ok, "step": step, "message": m.group(0) if m else _error_tail(proc)}
 
 
-def run_campaign(trials: int, config: str, seed: int, root: Path, *,
+def run_campaign(trials: int, config: str, seed: int, root: Path, *, code: Path = REPO,
                  log=lambda s: print(s, file=sys.stderr, flush=True)) -> dict:
-    """The reference run, then `trials` fault trials; the summary dict."""
+    """The reference run, then `trials` fault trials of the repository at `code`; the summary."""
     from panrecon_jax.config import load_config
 
-    cfg = load_config(str(REPO / config) if not Path(config).is_absolute() else config)
+    cfg = load_config(str(code / config))
     steps = min(int(cfg.train.stage1_steps) if int(cfg.train.steps) < 0 else int(cfg.train.steps),
                 10_000)
     rng = random.Random(seed)
     t0 = time.monotonic()
     log(f"fault_campaign: reference run of {config} in {root / 'reference'} ...")
-    ref = run_reference(config, root, timeout_s=3600)
+    ref = run_reference(code, config, root, timeout_s=3600)
     log(f"  {ref['total_s']:.0f} s, {len(ref['writes'])} atomic writes, stages "
         + ", ".join(f"{s} {v:.1f} s" for s, v in ref["seconds"].items()))
     timeout_s = max(10 * ref["total_s"], 300)
     results = []
     for i in range(trials):
-        rec = run_trial(i, ref, config, root, rng, steps=steps, timeout_s=timeout_s)
+        rec = run_trial(i, ref, code, config, root, rng, steps=steps, timeout_s=timeout_s)
         results.append(rec)
         log(f"  trial {i}: {rec['outcome']}  plan {json.dumps(rec['plan'])}"
             + (f"  corrupted {rec['corrupted']['file']}" if rec.get("corrupted") else "")
@@ -343,7 +344,8 @@ def run_campaign(trials: int, config: str, seed: int, root: Path, *,
                          "detected": r.get("detected")} for r in corrupted],
         "nan_stop": next((r["nan"] for r in results if "nan" in r), None),
         "kills": sum(c["rc"] == -signal.SIGKILL for r in results for c in r["calls"]),
-        "config": config, "seed": seed, "seconds": round(time.monotonic() - t0, 1),
+        "config": config, "seed": seed, "code": str(code),
+        "seconds": round(time.monotonic() - t0, 1),
     }
 
 
@@ -355,10 +357,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     ap.add_argument("--root", default="", help="folder for the workdirs (default: a new temp dir)")
     ap.add_argument("--keep", action="store_true", help="keep the reference workdir")
+    ap.add_argument("--code", default=str(REPO),
+                    help="repository whose experiments/reconstruct.py runs (default: this one; "
+                         "a frozen copy, e.g. `git archive HEAD`, keeps edits made during a long "
+                         "campaign out of it)")
     args = ap.parse_args(argv)
     root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="fault_campaign_"))
     root.mkdir(parents=True, exist_ok=True)
-    summary = run_campaign(args.trials, args.config, args.seed, root)
+    summary = run_campaign(args.trials, args.config, args.seed, root,
+                           code=Path(args.code).resolve())
     if not args.keep:
         shutil.rmtree(root / "reference", ignore_errors=True)
     if args.json:
