@@ -36,9 +36,10 @@ def room():
 
 
 def test_presets_meet_their_calibration_targets(room):
-    config, scene = room
+    base, scene = room
     scores = {}
     for preset in PRESETS:
+        config = base.copy_and_resolve_references()  # the module fixture stays untouched
         config.perception.simulated.preset = preset
         model = SimulatedMasks(scene, config)
         idx = range(scene.num_frames)
@@ -48,7 +49,6 @@ def test_presets_meet_their_calibration_targets(room):
         scores[preset] = q["miou"]
         lo, hi = TARGETS[preset]
         assert lo <= q["miou"] <= hi, (preset, q)
-    config.perception.simulated.preset = "realistic"
     assert scores["easy"] > scores["realistic"] > scores["hard"]
 
 
