@@ -198,3 +198,32 @@ def test_associate_dispatch_gt_boxes_reidentifies_and_per_frame_passes_on():
     for a, b in zip(per.associated, labels):
         assert (a.instance == b.instance).all() and (a.semantic == b.semantic).all()
     assert not per.vertex_instance.any()
+
+
+@pytest.mark.slow  # two stage-2 compiles: ~45 s of CPU
+@pytest.mark.parametrize("method", ["linear_assignment", "contrastive"])
+def test_per_frame_instance_losses_train_in_the_jitted_step(method):
+    """The Hungarian matching (pure_callback) and the contrastive loss inside the jitted,
+    differentiated step: finite, decreasing, and moving the instance head."""
+    import jax
+
+    from panrecon_jax.config import class_registry
+    from panrecon_jax.train import step as step_mod
+    from tests.test_train import box_room, fresh_state, make_config, with_labels
+
+    config = make_config(**{f"train.weights.{k}": 0.0
+                            for k in ("depth", "sdf_near", "sdf_far", "eikonal", "color")},
+                         **{"field.sampling.n_importance": 0, "association.method": method})
+    registry = class_registry(config)
+    data, norm = box_room()
+    dev = with_labels(data, registry).to_device(norm, thing_mask=registry.thing_mask(),
+                                                num_instances=32)
+    state = fresh_state(config, stage=2)
+    before = jax.device_get(state.params["instance"][-1]["w"])
+    fn = step_mod.make_train_step(config, stage=2)
+    inst = []
+    for _ in range(15):
+        state, m = fn(state, dev)
+        inst.append(float(m["instance"]))
+    assert np.isfinite(inst).all() and inst[-1] < inst[0]
+    assert not np.array_equal(before, jax.device_get(state.params["instance"][-1]["w"]))
