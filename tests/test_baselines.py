@@ -2,14 +2,17 @@
 matching, the supervised-contrastive loss and HDBSCAN clustering of Contrastive Lift, the
 gt_boxes reference, and the label-ablation switches (class vote, feature propagation)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from panrecon_jax.association import contrastive, gt_boxes, linear_assignment, matching
+from panrecon_jax.config import load_config
 from panrecon_jax.field import heads, losses
 from panrecon_jax.perception.labels import FrameLabels
 from panrecon_jax.train.step import matched_instance_targets
+from tests.conftest import REPO
 
 
 def _labels(instance, classes, semantic=None):
@@ -106,7 +109,7 @@ def test_hdbscan_clusters_and_folded_head():
     assert centres.shape == (3, 6)
     assert sorted(cls[1:].tolist()) == [2, 2, 3]
     # the folded head's argmax is the nearest centre of the original embedding
-    head = heads.mlp_init(__import__("jax").random.PRNGKey(0), (5, 8, 6))
+    head = heads.mlp_init(jax.random.PRNGKey(0), (5, 8, 6))
     x = rng.standard_normal((40, 5)).astype(np.float32)
     e = np.asarray(heads.mlp_apply(head, jnp.asarray(x), jnp.tanh))
     folded = contrastive.fold_centres(head, centres)
@@ -151,15 +154,10 @@ def test_class_vote_off_keeps_perception_classes():
 
 
 def test_feature_propagation_switch():
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "configs"))
-    import smoke
-
     from panrecon_jax.field.model import FieldSpec
     from panrecon_jax.train.step import StepSpec
 
-    c = smoke.get_config()
+    c = load_config(str(REPO / "configs" / "smoke.py"))
     on = StepSpec.from_config(c, 2)
     c.field.feature_propagation = False
     off = StepSpec.from_config(c, 2)
@@ -172,9 +170,8 @@ def test_feature_propagation_switch():
 def test_associate_dispatch_gt_boxes_reidentifies_and_per_frame_passes_on():
     import assoc_scenes as sc
     from panrecon_jax.association.associate import associate
-    from panrecon_jax.config import load_config
 
-    cfg = load_config("configs/smoke.py").association
+    cfg = load_config(str(REPO / "configs" / "smoke.py")).association
     parts = sc.box_parts([(0.0, 0.0, 0.2)], [(0.25, 0.25, 0.2)], [sc.CHAIR])
     c2w = np.concatenate([sc.orbit(4, span_deg=30),  # the box, then away, then back
                           sc.orbit(4, start_deg=40, span_deg=30, target=(1.4, 1.4, 0.0)),
@@ -205,8 +202,6 @@ def test_associate_dispatch_gt_boxes_reidentifies_and_per_frame_passes_on():
 def test_per_frame_instance_losses_train_in_the_jitted_step(method):
     """The Hungarian matching (pure_callback) and the contrastive loss inside the jitted,
     differentiated step: finite, decreasing, and moving the instance head."""
-    import jax
-
     from panrecon_jax.config import class_registry
     from panrecon_jax.train import step as step_mod
     from tests.test_train import box_room, fresh_state, make_config, with_labels
