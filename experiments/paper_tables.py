@@ -6,8 +6,8 @@
 Reads the quality benchmark's workdirs (experiments/benchmark_quality.py): ours (graph, the
 defaults) is `<root>/<world>/<scene>_s<seed>/`; every other variant is one config switch,
 run by benchmark_quality.run_one into `<root>/variants/<variant>/<world>/<scene>_s<seed>/`
-(`--run` runs the missing ones, one after another, resumable). Writes, as mean ± std over
-the seeds (benchmark_quality.summarize):
+(`--run` runs them, ours included, one after another; finished ones are skipped). Writes,
+as mean ± std over the seeds (benchmark_quality.summarize):
 - methods x PQ^s / mIoU / mCov per scene (the paper's Table "panoptic"): ours (graph),
   tracking, linear assignment (Panoptic Lifting), contrastive (PVLFF / Contrastive Lift) and
   the gt_boxes REFERENCE (reads ground-truth 3D boxes, the Panoptic NeRF setting);
@@ -163,14 +163,16 @@ def markdown(table: dict, order: dict, world: str, seeds: list[int], missing: li
 
 def run_missing(root: Path, world: str, scenes: list[str], seeds: list[int],
                 variants: list[str]) -> list[str]:
-    """Run (or resume) every variant's benchmark workdir with benchmark_quality.run_one."""
+    """Run (or resume) each variant's benchmark workdirs with benchmark_quality.run_one
+    (ours: the benchmark's own workdirs, at the defaults)."""
     failures = []
     for name in variants:
-        extra = [f"--config.{k}={v}" for k, v in VARIANTS[name].items()]
+        extra = [f"--config.{k}={v}" for k, v in VARIANTS.get(name, {}).items()]
+        base = root if name == OURS else root / "variants" / name
         for scene in scenes:
             for seed in seeds:
                 try:
-                    bq.run_one(scene, seed, world, root / "variants" / name, extra)
+                    bq.run_one(scene, seed, world, base, extra)
                 except RuntimeError as e:
                     failures.append(str(e))
                     print(f"error: {e}", file=sys.stderr)
@@ -183,15 +185,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--world", default="honest", choices=sorted(bq.WORLDS))
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated (0-2 = development)")
     ap.add_argument("--scenes", default="room,street", help="comma-separated: room, street")
-    ap.add_argument("--run", action="store_true", help="run the missing variant workdirs first "
-                    "(ours: experiments/benchmark_quality.py)")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="variants --run runs")
+    ap.add_argument("--run", action="store_true", help="run (resume) the workdirs first; "
+                    "complete ones are skipped by their stage markers")
+    ap.add_argument("--variants", default=",".join((OURS, *VARIANTS)),
+                    help="what --run runs: ours and / or variant names")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     scenes = [s.strip() for s in a.scenes.split(",") if s.strip()]
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
-    bad = [s for s in scenes if s not in bq.SCENES] + [v for v in variants if v not in VARIANTS]
+    bad = [s for s in scenes if s not in bq.SCENES] + [v for v in variants
+                                                       if v != OURS and v not in VARIANTS]
     if bad or not seeds:
         ap.error(f"unknown scenes / variants {bad} (scenes {sorted(bq.SCENES)}, variants "
                  f"{sorted(VARIANTS)}), or no seeds")

@@ -68,3 +68,24 @@ def test_bad_metrics_file_is_named(tmp_path):
     (d / "metrics.json").write_text("{not json")
     with pytest.raises(ValueError, match="metrics.json"):
         pt.read_metrics(d.parent)
+
+
+def test_run_calls_benchmark_run_one_per_variant(tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def fake_run_one(scene, seed, world, root, extra):
+        calls.append((scene, seed, world, root, extra))
+        return root / world / f"{scene}_s{seed}"
+
+    monkeypatch.setattr(pt.bq, "run_one", fake_run_one)
+    assert pt.main(["--root", str(tmp_path), "--seeds", "1", "--scenes", "room", "--run",
+                    "--variants", "ours,neither"]) == 0
+    assert calls == [
+        ("room", 1, "honest", tmp_path, []),
+        ("room", 1, "honest", tmp_path / "variants" / "neither",
+         ["--config.association.class_vote=False", "--config.field.feature_propagation=False"]),
+    ]
+    # where run_one writes is where the tables read
+    assert pt.workdir(tmp_path, "honest", "neither", "room", 1) == \
+        fake_run_one("room", 1, "honest", tmp_path / "variants" / "neither", [])
+    assert "Missing runs (8)" in capsys.readouterr().out
