@@ -1,13 +1,17 @@
-"""One run per workdir: `<workdir>/.lock` holds the writer's pid and host (docs/workdir.md).
+"""One run per workdir: `<workdir>/.lock`, held with an exclusive flock (docs/workdir.md).
 
-A second run on the same workdir refuses with the holder's pid. The lock is removed when the
-run exits (also on an exception); a run killed with SIGKILL leaves it behind, and the next run
-on the same host sees that its pid is gone, says so and takes the lock over. A lock from
-another host cannot be checked and is never taken over.
+The run keeps the lock file open with `fcntl.flock(LOCK_EX)` and writes its pid and host into
+it; a second run's non-blocking flock fails and it refuses, naming the holder's pid. The
+kernel drops the flock when the holder exits however it dies (SIGKILL included), so a lock
+file that nobody holds is stale by definition, whatever pid it names (no pid checks, no
+races between two runs taking over one stale lock). The file is removed on a clean exit; a
+run that took the lock re-checks that the path still is the file it locked (another run may
+have removed it in between) and retries otherwise.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import socket
@@ -18,30 +22,19 @@ from typing import Callable
 from panrecon_jax.errors import UserInputError
 
 LOCK_NAME = ".lock"
+RETRIES = 5  # the path was replaced between open and flock: try again
 
 
 class WorkdirLocked(UserInputError):
     """Another live run holds the workdir."""
 
 
-def _pid_alive(pid: int) -> bool:
-    """True if a process with this pid exists on this host (signal 0 only checks)."""
+def _read_holder(fd: int) -> dict:
+    """The lock file's {"pid", "host", "started"} ({} when empty or torn)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by another user
-        return True
-    return True
-
-
-def _read_holder(path: Path) -> dict | None:
-    """The lock's {"pid", "host", "started"}, None when gone or torn (killed while writing)."""
-    try:
-        holder = json.loads(path.read_text())
-        return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
-    except FileNotFoundError:
-        return None
+        os.lseek(fd, 0, os.SEEK_SET)
+        holder = json.loads(os.read(fd, 4096).decode() or "{}")
+        return holder if isinstance(holder, dict) else {}
     except (OSError, ValueError):
         return {}
 
@@ -52,46 +45,50 @@ class WorkdirLock:
     def __init__(self, folder: str | os.PathLike, *, log: Callable[[str], None] = print):
         self.path = Path(folder) / LOCK_NAME
         self.log = log
+        self.fd: int | None = None
         self.me = {"pid": os.getpid(), "host": socket.gethostname(),
                    "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
     def acquire(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(3):  # a stale lock is removed, then the exclusive create is retried
+        for _ in range(RETRIES):
+            fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                self._take_over_if_stale(_read_holder(self.path))
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise WorkdirLocked(
+                    f"{self.path.parent}: another run (pid {holder.get('pid', '?')} on host "
+                    f"{holder.get('host', '?')!r}, started {holder.get('started', '?')}) is "
+                    f"using this workdir; wait for it to finish or use another --workdir "
+                    f"(lock file {self.path})") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:  # removed by its previous holder after we opened it
+                os.close(fd)
                 continue
-            with os.fdopen(fd, "w") as f:
-                f.write(json.dumps(self.me) + "\n")
+            old = _read_holder(fd)
+            if old:
+                self.log(f"  warning: stale workdir lock {self.path} (pid {old.get('pid')} on "
+                         f"{old.get('host')!r} no longer holds it); taking it over")
+            os.ftruncate(fd, 0)
+            os.lseek(fd, 0, os.SEEK_SET)
+            os.write(fd, (json.dumps(self.me) + "\n").encode())
+            self.fd = fd
             return
         raise WorkdirLocked(f"{self.path}: could not take the workdir lock (other runs keep "
-                            f"taking it)")
-
-    def _take_over_if_stale(self, holder: dict | None) -> None:
-        """Refuse when a live run holds the lock; remove it when its process is gone."""
-        if holder is None:  # vanished between our create and read: just retry
-            return
-        pid, host = holder.get("pid"), holder.get("host")
-        if holder and host != self.me["host"]:
-            raise WorkdirLocked(f"{self.path.parent}: in use by pid {pid} on host {host!r} "
-                                f"(since {holder.get('started')}); this host cannot check "
-                                f"whether it still runs: wait, or delete {self.path} if it "
-                                f"does not")
-        if holder and _pid_alive(int(pid)):
-            raise WorkdirLocked(f"{self.path.parent}: another run (pid {pid}, started "
-                                f"{holder.get('started')}) is using this workdir; wait for it "
-                                f"to finish or use another --workdir (lock file {self.path})")
-        what = f"pid {pid} is not running" if holder else "the lock file is unreadable"
-        self.log(f"  warning: stale workdir lock {self.path} ({what}); taking it over")
-        self.path.unlink(missing_ok=True)
+                            f"replacing it)")
 
     def release(self) -> None:
-        """Remove the lock if it is still ours."""
-        holder = _read_holder(self.path)
-        if holder and holder.get("pid") == self.me["pid"] and holder.get("host") == self.me["host"]:
-            self.path.unlink(missing_ok=True)
+        """Remove the lock file and drop the flock (the file first: no one can lock it then)."""
+        if self.fd is None:
+            return
+        self.path.unlink(missing_ok=True)
+        os.close(self.fd)
+        self.fd = None
 
     def __enter__(self) -> "WorkdirLock":
         self.acquire()

@@ -301,15 +301,32 @@ def test_config_and_file_problems_come_in_one_error(setup):
 
 # ---- workdir lock -----------------------------------------------------------------------
 def test_a_second_run_on_a_workdir_refuses_with_the_holders_pid(tmp_path):
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    code = ("import sys, time; from panrecon_jax.workdir_lock import WorkdirLock\n"
+            f"lock = WorkdirLock({str(tmp_path)!r}, log=lambda s: None); lock.acquire()\n"
+            "print('held', flush=True); time.sleep(30)")
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              cwd=REPO)
     try:
-        write_json(tmp_path / LOCK_NAME, {"pid": holder.pid, "host": os.uname().nodename,
-                                          "started": "now"})
+        assert holder.stdout.readline().strip() == "held"
         with pytest.raises(WorkdirLocked, match=f"pid {holder.pid}"):
             WorkdirLock(tmp_path, log=lambda s: None).acquire()
     finally:
         holder.kill()
         holder.wait()
+    # killed with SIGKILL: the kernel dropped its flock, so the next run takes the lock over
+    logs: list[str] = []
+    with WorkdirLock(tmp_path, log=logs.append):
+        pass
+    assert any("stale" in line and str(holder.pid) in line for line in logs)
+
+
+def test_a_lock_file_naming_a_live_pid_but_held_by_no_one_is_stale(tmp_path):
+    write_json(tmp_path / LOCK_NAME, {"pid": os.getppid(), "host": os.uname().nodename,
+                                      "started": "then"})  # a live pid that holds no flock
+    logs: list[str] = []
+    with WorkdirLock(tmp_path, log=logs.append):
+        assert f"{os.getpid()}" in (tmp_path / LOCK_NAME).read_text()
+    assert any("stale" in line for line in logs) and not (tmp_path / LOCK_NAME).exists()
 
 
 def test_a_stale_lock_is_taken_over_with_a_warning_and_released_on_exit(tmp_path):
