@@ -76,26 +76,30 @@ class Run:
     def marker(self, stage: str) -> Path:
         return self.path(stage, "stage.json")
 
-    def is_complete(self, stage: str) -> bool:
+    def is_complete(self, stage: str, *, repair: bool = True) -> bool:
         """Its marker exists and every output the marker records is intact.
 
         A damaged stage (unreadable marker, an output missing or of another size / sha256)
-        is said in a log line and its outputs are discarded (training stages: only the
-        damaged files, the checkpoints resume it), so it is recomputed, never trusted.
+        is said in a log line and, with `repair` (only under the workdir lock), its outputs
+        are discarded (training stages: only the damaged files, the checkpoints resume it),
+        so it is recomputed, never trusted. repair=False only looks.
         """
         if not self.marker(stage).exists():
             return False
         try:
             recorded = wd.read_json(self.marker(stage)).get("outputs", {})
         except (ValueError, AttributeError) as e:
-            self.log(f"  {self.marker(stage)} is unreadable ({e}): stage {stage} runs again")
-            self.marker(stage).unlink()
+            if repair:
+                self.log(f"  {self.marker(stage)} is unreadable ({e}): stage {stage} runs again")
+                self.marker(stage).unlink()
             return False
         folder = self.path(stage)
         damaged = sorted(rel for rel, want in recorded.items()
                          if not (folder / rel).is_file() or _file_record(folder / rel) != want)
         if not damaged:
             return True
+        if not repair:
+            return False
         self.log(f"  stage {stage}: {len(damaged)} output(s) missing or changed since it "
                  f"finished ({', '.join(damaged[:4])}{', ...' if len(damaged) > 4 else ''}): "
                  "recomputing it")
@@ -162,11 +166,15 @@ def _write_config(run: Run) -> None:
     wd.write_json(path, resolved)
 
 
-def pending_stages(r: Run, rerun: list[str], stop_after: str) -> list[str]:
-    """The stages this call will run: incomplete, rerun, or after one that runs."""
+def pending_stages(r: Run, rerun: list[str], stop_after: str, *,
+                   repair: bool = True) -> list[str]:
+    """The stages this call will run: incomplete, rerun, or after one that runs.
+
+    repair: discard a damaged stage's outputs (Run.is_complete); only under the lock.
+    """
     out = []
     for stage in STAGES:
-        if out or stage in rerun or not r.is_complete(stage):
+        if out or stage in rerun or not r.is_complete(stage, repair=repair):
             out.append(stage)
         if stage == stop_after:
             break
@@ -184,7 +192,9 @@ def checked_run(config: ml_collections.ConfigDict, *, log: Callable[[str], None]
     r = None
     if not validate.blocks_inputs(problems):
         r = Run(config, log=log)
-        pending = pending_stages(r, _rerun_list(config), config.pipeline.stop_after)
+        # only looks: nothing in the workdir changes before the run holds its lock
+        pending = pending_stages(r, _rerun_list(config), config.pipeline.stop_after,
+                                 repair=False)
         if pending:
             problems += validate.input_problems(r, pending)
     validate.raise_if_any(problems, f"run {config.name!r}")
