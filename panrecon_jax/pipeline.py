@@ -10,6 +10,7 @@ Re-running a stage (`pipeline.rerun`) invalidates the stages after it.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import shutil
 import time
@@ -23,8 +24,9 @@ import numpy as np
 from panrecon_jax import validate
 from panrecon_jax import workdir as wd
 from panrecon_jax.config import (base_defaults, class_registry, complete_from_defaults,
-                                 config_to_dict, workdir_of)
+                                 config_to_dict, set_key, workdir_of)
 from panrecon_jax.data.scene import Scene, SceneNorm
+from panrecon_jax.errors import UserInputError
 from panrecon_jax.workdir_lock import WorkdirLock
 
 STAGES = ("stage1", "perception", "association", "stage2", "export", "eval")
@@ -69,7 +71,7 @@ class Run:
                 self.log(f"  {path} is unreadable ({e}): recomputed from the scene")
         # the training frames alone bound the field: held-out views must not shape it
         norm = self.scene.select(self.split[0]).normalization()
-        wd.write_json(path, norm.to_json())
+        wd.write_json(path, {**norm.to_json(), "scene_sha256": scene_fingerprint(self.scene)})
         return norm
 
     # ---- stage bookkeeping -------------------------------------------------------------
@@ -127,6 +129,19 @@ class Run:
             return float(wd.read_json(self.marker(stage))["seconds"])
         except (FileNotFoundError, ValueError, KeyError):
             return None
+
+
+def scene_fingerprint(scene: Scene) -> str:
+    """sha256 of what identifies a scene's frames: names, K, c2w, first rgb and depth frame.
+
+    Stored in scene_norm.json, so re-evaluating a run against a scene its config now makes
+    differently (a generator or loader changed) is refused instead of silently wrong.
+    """
+    h = hashlib.sha256("\n".join(scene.names).encode())
+    for a in (np.round(scene.K, 6), np.round(scene.c2w, 6), np.asarray(scene.rgb[0]),
+              np.asarray(scene.depth[0], np.float32)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 def _file_record(path: Path) -> dict:
@@ -270,7 +285,22 @@ def _print_summary(r: Run, metrics: dict, timings: dict, wall: float) -> None:
 
 # Keys whose value in runs made before the key existed differs from today's default: a stored
 # config without them ran the old way (test views were volume-rendered before eval.render).
-OLD_RUN_VALUES = {"eval.render": "volume"}
+OLD_RUN_VALUES = {"eval.render": "volume", "data.synthetic.sensor": "clean"}
+
+
+def _check_same_scene(r: Run) -> None:
+    """Refuse to re-score a run against a scene its config no longer makes (fingerprint)."""
+    path = r.path("scene_norm.json")
+    stored = wd.read_json(path).get("scene_sha256") if path.is_file() else None
+    if stored is None:
+        r.log(f"  warning: {path} has no scene fingerprint (a run from before it was kept): "
+              "cannot check that the scene is the one the run was made from")
+        return
+    if stored != scene_fingerprint(r.scene):
+        raise UserInputError([f"{r.dir}: the scene its config.json makes today differs from "
+                              f"the one the run was made from (frames, poses or images "
+                              f"changed, e.g. a generator or loader update); re-run the "
+                              f"pipeline instead of re-evaluating"])
 
 
 def _stored_config(workdir: str | Path) -> tuple[ml_collections.ConfigDict, list[str]]:
@@ -296,14 +326,14 @@ def evaluate(workdir: str | Path, *, protocol: str | None = None, render: str | 
     config, filled = _stored_config(workdir)
     for key in filled:
         if key in OLD_RUN_VALUES:
-            group, name = key.split(".")
-            config[group][name] = OLD_RUN_VALUES[key]
+            set_key(config, key, OLD_RUN_VALUES[key])
             log(f"  {key} = {OLD_RUN_VALUES[key]!r}: how runs without the key worked")
     if protocol:
         config.eval.protocol = protocol
     if render:
         config.eval.render = render
     r = Run(config, log=log)
+    _check_same_scene(r)
     with WorkdirLock(r.dir, log=log):
         for stage in ("stage2", "export"):
             if not r.is_complete(stage):

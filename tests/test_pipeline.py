@@ -131,3 +131,31 @@ def test_benchmark_collects_a_run_and_summarizes_seeds(smoke_run):
     assert table["miou"]["std"] == pytest.approx(np.sqrt(2.0))  # sample std of x, x + 2
     md = bench.markdown({"room": table}, "honest", [0, 1])
     assert "| mIoU (path views) (%) |" in md and "± 1.4" in md
+
+
+def test_evaluate_refuses_a_scene_other_than_the_runs(smoke_run):
+    from panrecon_jax.errors import UserInputError
+
+    workdir = smoke_run[0]
+    path = workdir / "scene_norm.json"
+    saved = path.read_text()
+    stored = json.loads(saved)
+    assert len(stored["scene_sha256"]) == 64
+    try:
+        path.write_text(json.dumps({**stored, "scene_sha256": "0" * 64}))
+        with pytest.raises(UserInputError, match="differs from the one the run was made from"):
+            pipeline.evaluate(workdir, log=lambda s: None)
+    finally:
+        path.write_text(saved)
+
+
+def test_scene_fingerprint_follows_poses_and_images():
+    from panrecon_jax.data.load import load_scene
+
+    scene = load_scene(load_config("configs/smoke.py"))
+    base = pipeline.scene_fingerprint(scene)
+    assert pipeline.scene_fingerprint(scene.select(range(scene.num_frames))) == base
+    moved = scene.select(range(scene.num_frames))
+    moved.c2w = moved.c2w.copy()
+    moved.c2w[3, 0, 3] += 0.01
+    assert pipeline.scene_fingerprint(moved) != base
