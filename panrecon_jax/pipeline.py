@@ -154,14 +154,20 @@ def _stage_fns() -> dict[str, Callable[[Run], None]]:
     return {name: getattr(stages, f"run_{name}") for name in STAGES}
 
 
-def _clear_training_state(r: Run, stage: str) -> None:
-    """Drop a stage's checkpoint and metrics log, so a recomputed stage starts over.
+def _clear_stage(r: Run, stage: str) -> None:
+    """Drop what a recomputed stage would otherwise resume from or leave stale.
 
-    An incomplete stage with nothing recomputed before it keeps them: that is a killed run,
-    which resumes from its last checkpoint.
+    Training stages lose their checkpoints and metrics log; the other stages lose their
+    folder (perception would otherwise find its done.json and return at once, and a file
+    the new run does not write would stay behind and be recorded in its marker). An
+    incomplete stage with nothing recomputed before it keeps everything: that is a killed
+    run, which resumes.
     """
-    shutil.rmtree(r.path(stage, "ckpt"), ignore_errors=True)
-    r.path(stage, "metrics.jsonl").unlink(missing_ok=True)
+    if stage in TRAINING_STAGES:
+        shutil.rmtree(r.path(stage, "ckpt"), ignore_errors=True)
+        r.path(stage, "metrics.jsonl").unlink(missing_ok=True)
+    else:
+        shutil.rmtree(r.path(stage), ignore_errors=True)
 
 
 def _write_config(run: Run) -> None:
@@ -244,7 +250,7 @@ def _run_stages(r: Run) -> dict:
             # recompute from scratch (no stale checkpoint) when asked or after an earlier
             # stage ran: later stages depend on its outputs
             if stage in rerun or stage != pending[0]:
-                _clear_training_state(r, stage)
+                _clear_stage(r, stage)
             r.is_complete(stage)  # a damaged stage's outputs are discarded, never reused
             r.marker(stage).unlink(missing_ok=True)
             log(f"[{i + 1}/{len(STAGES)}] {stage} ...")

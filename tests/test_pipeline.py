@@ -105,6 +105,11 @@ def test_rerun_starts_a_stage_over_but_a_killed_stage_resumes(tmp_path, monkeypa
     config.pipeline.rerun = "association"
     pipeline.run(config, log=lambda m: None)
     assert not seen["association"] and not seen["stage2"]  # both started over
+    stale = tmp_path / "perception" / "stale.txt"  # a file the recomputed stage does not write
+    stale.write_text("old")
+    config.pipeline.rerun = "perception"
+    pipeline.run(config, log=lambda m: None)
+    assert not stale.exists() and not seen["perception"]  # a non-training stage starts clean
 
 
 def _benchmark_module():
