@@ -45,6 +45,15 @@ def disk_errors_named(path: str | os.PathLike) -> Iterator[None]:
                                 "same command again (files already written are intact)") from e
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+FILE_MODE = 0o666 & ~_umask()  # what open() would give a new file (mkstemp gives 0600)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; rename it onto `path` on success."""
@@ -58,6 +67,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         try:
             yield tmp
             _fault_hooks(path, tmp)
+            os.chmod(tmp, FILE_MODE)  # mkstemp makes 0600: outputs are for the group too
             os.replace(tmp, path)
         finally:
             if tmp.exists():

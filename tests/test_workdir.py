@@ -48,3 +48,15 @@ def test_missing_and_corrupt_files_name_the_path(tmp_path):
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(ValueError, match="bad.json"):
         workdir.read_json(tmp_path / "bad.json")
+
+
+def test_atomic_writes_get_the_mode_of_an_ordinary_new_file(tmp_path):
+    """mkstemp's 0600 would hide a shared workdir's outputs from the group (umask applies)."""
+    import os
+
+    from panrecon_jax import workdir as wd
+
+    wd.write_json(tmp_path / "a.json", {"x": 1})
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    assert os.stat(tmp_path / "a.json").st_mode & 0o777 == plain.stat().st_mode & 0o777
