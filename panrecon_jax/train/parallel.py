@@ -6,8 +6,7 @@ frames are replicated over a one-axis `Mesh` ("rays"), and inside the jitted ste
 sampled batch of rays is constrained to be split along that axis, so every device renders
 and differentiates its share of the rays and XLA all-reduces the gradients. The program is
 the single-device one (same key, same rays), so the losses agree with one device up to
-float reduction order. Multi-host runs (`jax.distributed.initialize`) see every process's
-devices in `jax.devices()`; the recipe is in the README ("Several devices and hosts").
+float reduction order. The pipeline has no multi-host mode yet (README, "Several devices").
 """
 
 from __future__ import annotations
