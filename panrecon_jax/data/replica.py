@@ -55,6 +55,29 @@ def _label_table(classes: ClassRegistry, label_names: Sequence[str], raw_labels:
     return None
 
 
+def _posed_frame_files(folder: Path, trajectory: str,
+                       streams: Sequence[tuple[str, str, str]], *, frame_stride: int,
+                       max_frames: int) -> tuple[np.ndarray, list[dict[int, Path]],
+                                                 np.ndarray, tuple[int, int]]:
+    """(poses [N, 16], each stream's {index: path}, selected ids [M], depth (H, W)): one file
+    per pose checked, so a missing or extra frame is named before anything is read.
+
+    streams: (subfolder, file regex with one int group, expected names with a `{last}` field).
+    """
+    poses = readers.read_rows(folder / trajectory, 16,
+                              what="trajectory (one 4x4 camera-to-world per line)")
+    files = [readers.numbered_files(folder / subfolder, pattern)
+             for subfolder, pattern, _ in streams]
+    for (subfolder, _, expected_names), got in zip(streams, files):
+        if list(got) != list(range(len(poses))):
+            raise ValueError(f"{folder}: {trajectory} has {len(poses)} poses, so {subfolder}/ "
+                             f"must hold {expected_names.format(last=len(poses) - 1)}; found "
+                             f"{len(got)} files (first ids {list(got)[:5]})")
+    ids = np.arange(len(poses))[readers.frame_indices(len(poses), stride=frame_stride,
+                                                      max_frames=max_frames)]
+    return poses, files, ids, readers.image_hw(files[-1][ids[0]])
+
+
 def load_replica(path: str | Path, scene: str = "", *, classes: ClassRegistry | None = None,
                  label_names: Sequence[str] = (), raw_labels: bool = False,
                  frame_stride: int = 1, max_frames: int = 0, depth_scale: float = 1000.0,
@@ -68,19 +91,11 @@ def load_replica(path: str | Path, scene: str = "", *, classes: ClassRegistry | 
         return load_replica_nice(folder, classes=classes, frame_stride=frame_stride,
                                  max_frames=max_frames, depth_max=depth_max,
                                  intrinsics=intrinsics)
-    poses = readers.read_rows(folder / "traj_w_c.txt", 16,
-                              what="trajectory (one 4x4 camera-to-world per line)")
-    rgb_files = readers.numbered_files(folder / "rgb", r"rgb_(\d+)\.png")
-    depth_files = readers.numbered_files(folder / "depth", r"depth_(\d+)\.png")
-    expected = list(range(len(poses)))
-    for kind, got in (("rgb", rgb_files), ("depth", depth_files)):
-        if list(got) != expected:
-            raise ValueError(f"{folder}: traj_w_c.txt has {len(poses)} poses, so {kind}/ must "
-                             f"hold {kind}_0 .. {kind}_{len(poses) - 1}.png; found {len(got)} "
-                             f"files (first ids {list(got)[:5]})")
-    ids = np.arange(len(poses))[readers.frame_indices(len(poses), stride=frame_stride,
-                                                      max_frames=max_frames)]
-    hw = readers.image_hw(depth_files[ids[0]])
+    poses, (rgb_files, depth_files), ids, hw = _posed_frame_files(
+        folder, "traj_w_c.txt",
+        [("rgb", r"rgb_(\d+)\.png", "rgb_0 .. rgb_{last}.png"),
+         ("depth", r"depth_(\d+)\.png", "depth_0 .. depth_{last}.png")],
+        frame_stride=frame_stride, max_frames=max_frames)
     rgb = LazyFrames([rgb_files[i] for i in ids], readers.ColorReader(*hw), (*hw, 3), np.uint8)
     depth = LazyFrames([depth_files[i] for i in ids],
                        readers.DepthPNGReader(depth_scale, depth_max), hw, np.float32)
@@ -129,19 +144,11 @@ def load_replica_nice(folder: str | Path, *, classes: ClassRegistry | None = Non
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: Replica (NICE-SLAM) sequence folder not found")
     cam_path, cam = _nice_camera(folder)
-    poses = readers.read_rows(folder / "traj.txt", 16,
-                              what="trajectory (one 4x4 camera-to-world per line)")
-    rgb_files = readers.numbered_files(folder / "results", r"frame(\d+)\.(?:jpg|png)")
-    depth_files = readers.numbered_files(folder / "results", r"depth(\d+)\.png")
-    expected = list(range(len(poses)))
-    for kind, got in (("frame", rgb_files), ("depth", depth_files)):
-        if list(got) != expected:
-            raise ValueError(f"{folder}: traj.txt has {len(poses)} poses, so results/ must hold "
-                             f"{kind}000000 .. {kind}{len(poses) - 1:06d}; found {len(got)} "
-                             f"files (first ids {list(got)[:5]})")
-    ids = np.arange(len(poses))[readers.frame_indices(len(poses), stride=frame_stride,
-                                                      max_frames=max_frames)]
-    hw = readers.image_hw(depth_files[ids[0]])
+    poses, (rgb_files, depth_files), ids, hw = _posed_frame_files(
+        folder, "traj.txt",
+        [("results", r"frame(\d+)\.(?:jpg|png)", "frame000000 .. frame{last:06d}"),
+         ("results", r"depth(\d+)\.png", "depth000000 .. depth{last:06d}")],
+        frame_stride=frame_stride, max_frames=max_frames)
     scale = float(cam["scale"])
     if not np.isfinite(scale) or scale <= 0:
         raise ValueError(f"{cam_path}: camera.scale must be > 0 (depth units per metre), "
