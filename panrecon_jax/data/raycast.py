@@ -17,6 +17,8 @@ import numpy as np
 
 from panrecon_jax.data import camera
 from panrecon_jax.data import primitives as prim
+from panrecon_jax.data.classes import ClassRegistry
+from panrecon_jax.data.scene import Scene
 
 NEAR_M = 0.02  # parts wholly nearer than this plane (camera z) are skipped
 LIGHTS = ((np.array([0.35, 0.55, 1.0]), 0.55), (np.array([-0.7, -0.35, 0.45]), 0.3))
@@ -233,3 +235,22 @@ def render_frames(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: i
         for key in out:
             out[key][i] = getattr(frame, key)
     return out
+
+
+def check_camera_clearance(parts: prim.PartSet, c2w: np.ndarray, margin_m: float,
+                           generator: str, seed: int, what: str) -> None:
+    """Refuse camera centres (c2w [N, 4, 4]) within `margin_m` of a part's box: a generator bug."""
+    bad = np.flatnonzero(parts.inside_aabbs(c2w[:, :3, 3], margin=margin_m))
+    if bad.size:
+        raise ValueError(f"{generator} generator (seed {seed}): {what} cameras "
+                         f"{bad[:10].tolist()} are within {margin_m} m of an object")
+
+
+def rendered_scene(frames: dict[str, np.ndarray], K: np.ndarray, c2w: np.ndarray, *,
+                   frame_prefix: str, classes: ClassRegistry, gt_mesh, name: str,
+                   outdoor: bool, source: str, offpath: Scene | None = None) -> Scene:
+    """Scene of `render_frames` output for c2w [N, 4, 4], frames named `{frame_prefix}-000000`.."""
+    return Scene(rgb=frames["rgb"], depth=frames["depth"], K=K, c2w=c2w,
+                 names=[f"{frame_prefix}-{i:06d}" for i in range(len(c2w))], classes=classes,
+                 semantic=frames["semantic"], instance=frames["instance"], gt_mesh=gt_mesh,
+                 name=name, outdoor=outdoor, source=source, offpath=offpath)

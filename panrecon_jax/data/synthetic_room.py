@@ -510,13 +510,6 @@ def offpath_poses(count: int, layout: RoomLayout, parts: prim.PartSet,
     return np.stack(poses)
 
 
-def _check_clearance(parts: prim.PartSet, c2w: np.ndarray, seed: int, what: str) -> None:
-    bad = np.flatnonzero(parts.inside_aabbs(c2w[:, :3, 3], margin=CAMERA_CLEARANCE_M))
-    if bad.size:
-        raise ValueError(f"room generator (seed {seed}): {what} cameras {bad[:10].tolist()} "
-                         f"are within {CAMERA_CLEARANCE_M} m of an object")
-
-
 def make_room(synthetic_cfg, *, seed: int) -> Scene:
     """The room Scene with rgb, depth, GT labels, the labelled GT mesh and off-path views.
 
@@ -538,7 +531,8 @@ def make_room(synthetic_cfg, *, seed: int) -> Scene:
     layout = room_layout(classes, rng)
     parts = prim.PartSet.pack(layout.parts)
     c2w = room_trajectory(n, layout)
-    _check_clearance(parts, c2w, seed, "training")
+    raycast.check_camera_clearance(parts, c2w, CAMERA_CLEARANCE_M, "room", seed,
+                                   "training")
     K = raycast.intrinsics_from_fov(h, w, float(synthetic_cfg.fov_deg))
     frames = raycast.render_frames(parts, K, c2w, h, w)
     mesh = prim.labelled_mesh(parts, max_edge=BASE_EDGE_M / 2 ** subdiv)
@@ -546,13 +540,13 @@ def make_room(synthetic_cfg, *, seed: int) -> Scene:
     offpath = None
     if n_off:
         c2w_off = offpath_poses(n_off, layout, parts, rng)
-        _check_clearance(parts, c2w_off, seed, "off-path")
+        raycast.check_camera_clearance(parts, c2w_off, CAMERA_CLEARANCE_M, "room", seed,
+                                       "off-path")
         off = raycast.render_frames(parts, K, c2w_off, h, w)
-        offpath = Scene(rgb=off["rgb"], depth=off["depth"], K=K, c2w=c2w_off,
-                        names=[f"offpath-{i:06d}" for i in range(n_off)], classes=classes,
-                        semantic=off["semantic"], instance=off["instance"], gt_mesh=mesh,
-                        name="synthetic_room/offpath", outdoor=False, source=source)
-    return Scene(rgb=frames["rgb"], depth=frames["depth"], K=K, c2w=c2w,
-                 names=[f"frame-{i:06d}" for i in range(n)], classes=classes,
-                 semantic=frames["semantic"], instance=frames["instance"], gt_mesh=mesh,
-                 name="synthetic_room", outdoor=False, source=source, offpath=offpath)
+        offpath = raycast.rendered_scene(off, K, c2w_off, frame_prefix="offpath",
+                                         classes=classes, gt_mesh=mesh,
+                                         name="synthetic_room/offpath", outdoor=False,
+                                         source=source)
+    return raycast.rendered_scene(frames, K, c2w, frame_prefix="frame", classes=classes,
+                                  gt_mesh=mesh, name="synthetic_room", outdoor=False,
+                                  source=source, offpath=offpath)

@@ -338,7 +338,8 @@ def make_street(synthetic_cfg, *, seed: int) -> Scene:
     style = street_style(rng, length)
     parts = prim.PartSet.pack(street_parts(classes, rng, style))
     c2w = street_trajectory(n, style, rng)
-    _check_clearance(parts, c2w, seed, "training")
+    raycast.check_camera_clearance(parts, c2w, CAMERA_CLEARANCE_M, "street", seed,
+                                   "training")
     K = raycast.intrinsics_from_fov(h, w, float(synthetic_cfg.fov_deg))
     frames = _render(parts, K, c2w, h, w, mode)
     mesh = prim.labelled_mesh(parts, max_edge=BASE_EDGE_M / 2 ** subdiv)
@@ -346,23 +347,16 @@ def make_street(synthetic_cfg, *, seed: int) -> Scene:
     offpath = None
     if n_off:
         c2w_off = offpath_poses(n_off, style, parts, rng)
-        _check_clearance(parts, c2w_off, seed, "off-path")
+        raycast.check_camera_clearance(parts, c2w_off, CAMERA_CLEARANCE_M, "street", seed,
+                                       "off-path")
         off = _render(parts, K, c2w_off, h, w, mode)
-        offpath = Scene(rgb=off["rgb"], depth=off["depth"], K=K, c2w=c2w_off,
-                        names=[f"offpath-{i:06d}" for i in range(n_off)], classes=classes,
-                        semantic=off["semantic"], instance=off["instance"], gt_mesh=mesh,
-                        name="synthetic_street/offpath", outdoor=True, source=source)
-    return Scene(rgb=frames["rgb"], depth=frames["depth"], K=K, c2w=c2w,
-                 names=[f"frame-{i:06d}" for i in range(n)], classes=classes,
-                 semantic=frames["semantic"], instance=frames["instance"], gt_mesh=mesh,
-                 name="synthetic_street", outdoor=True, source=source, offpath=offpath)
-
-
-def _check_clearance(parts: prim.PartSet, c2w: np.ndarray, seed: int, what: str) -> None:
-    bad = np.flatnonzero(parts.inside_aabbs(c2w[:, :3, 3], margin=CAMERA_CLEARANCE_M))
-    if bad.size:
-        raise ValueError(f"street generator (seed {seed}): {what} cameras {bad[:10].tolist()} "
-                         f"are within {CAMERA_CLEARANCE_M} m of an object")
+        offpath = raycast.rendered_scene(off, K, c2w_off, frame_prefix="offpath",
+                                         classes=classes, gt_mesh=mesh,
+                                         name="synthetic_street/offpath", outdoor=True,
+                                         source=source)
+    return raycast.rendered_scene(frames, K, c2w, frame_prefix="frame", classes=classes,
+                                  gt_mesh=mesh, name="synthetic_street", outdoor=True,
+                                  source=source, offpath=offpath)
 
 
 def _render(parts: prim.PartSet, K, c2w: np.ndarray, h: int, w: int, mode: str) -> dict:
