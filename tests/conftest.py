@@ -1,5 +1,6 @@
 """Test set-up: CPU only, loud rank promotion, derandomised hypothesis in CI."""
 
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -20,3 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 REDKITCHEN = SHARED / "data" / "redkitchen-50"
 sys.path.insert(0, str(REPO))
+
+
+def load_experiment(name: str):
+    """experiments/<name>.py as a module (the scripts are not a package, so tests load them)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import paper_tables as pt  # noqa: E402
+from tests.conftest import load_experiment
+
+pt = load_experiment("paper_tables")
 
 # per run: (pq_s, miou, mcov) at seed 0; seed 1 adds 2 to each
 FAKE = {"ours": (60, 70, 65), "tracking": (50, 66, 55), "linear_assignment": (40, 65, 30),

@@ -8,6 +8,7 @@ import pytest
 from panrecon_jax import pipeline
 from panrecon_jax.config import load_config
 from panrecon_jax.export.meshes import read_labelled_ply
+from tests.conftest import load_experiment
 
 
 @pytest.fixture(scope="module")
@@ -112,19 +113,8 @@ def test_rerun_starts_a_stage_over_but_a_killed_stage_resumes(tmp_path, monkeypa
     assert not stale.exists() and not seen["perception"]  # a non-training stage starts clean
 
 
-def _benchmark_module():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "benchmark_quality.py"
-    spec = importlib.util.spec_from_file_location("benchmark_quality", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_benchmark_collects_a_run_and_summarizes_seeds(smoke_run):
-    bench = _benchmark_module()
+    bench = load_experiment("benchmark_quality")
     entry = bench.collect(smoke_run[0])
     for key in ("pq_s", "miou", "mcov", "chamfer_l1_cm", "time_total", "input_raw_miou",
                 "input_corrected_miou"):

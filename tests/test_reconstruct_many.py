@@ -1,6 +1,5 @@
 """experiments/reconstruct_many.py: scene lists, shards, failures, resume, aggregated table."""
 
-import importlib.util
 import json
 import re
 import sys
@@ -9,12 +8,9 @@ from pathlib import Path
 import pytest
 
 from panrecon_jax.workdir import read_json, write_json
+from tests.conftest import REPO, load_experiment
 
-REPO = Path(__file__).resolve().parent.parent
-spec = importlib.util.spec_from_file_location("reconstruct_many",
-                                              REPO / "experiments" / "reconstruct_many.py")
-many = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(many)
+many = load_experiment("reconstruct_many")
 
 
 class FakeRunner:

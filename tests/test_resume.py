@@ -1,7 +1,6 @@
 """Kill at any moment, resume to the same result: checkpoints, damage, NaN stop, full disk."""
 
 import errno
-import importlib.util
 import json
 import os
 import subprocess
@@ -15,7 +14,7 @@ from panrecon_jax import pipeline, workdir
 from panrecon_jax.config import load_config
 from panrecon_jax.train import loop
 from panrecon_jax.train.batcher import sample_batch
-from tests.conftest import REPO
+from tests.conftest import REPO, load_experiment
 from tests.test_train import box_room, fresh_state, make_config
 
 STEPS = 8
@@ -209,16 +208,8 @@ def test_a_complete_stage_with_a_damaged_output_is_recomputed(tmp_path, monkeypa
     assert workdir.read_json(tmp_path / "config.json")["name"] == "smoke"
 
 
-def _campaign():
-    path = REPO / "experiments" / "fault_campaign.py"
-    spec = importlib.util.spec_from_file_location("fault_campaign", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_campaign_comparison_sees_one_changed_byte_and_ignores_timings(tmp_path):
-    fc = _campaign()
+    fc = load_experiment("fault_campaign")
     for name in ("ref", "got"):
         workdir.write_bytes(tmp_path / name / "export" / "mesh.ply", b"ply 123")
         workdir.write_json(tmp_path / name / "stage1" / "stage.json", {"seconds": len(name)})
@@ -234,7 +225,7 @@ def test_the_campaign_comparison_sees_one_changed_byte_and_ignores_timings(tmp_p
 @pytest.mark.slow
 def test_the_campaign_runs_one_trial_on_the_smoke_config(tmp_path):
     """Reference run plus one trial (the forced NaN, then resumes): about 3 minutes here."""
-    summary = _campaign().run_campaign(1, "configs/smoke.py", 0, tmp_path, log=lambda s: None)
+    summary = load_experiment("fault_campaign").run_campaign(1, "configs/smoke.py", 0, tmp_path, log=lambda s: None)
     assert summary["trials"] == 1 and not summary["failures"], summary
     assert summary["identical"] + summary["clear_errors"] == 1
     assert summary["nan_stop"]["ok"], summary["nan_stop"]
