@@ -239,12 +239,9 @@ def _mask_files_problem(paths: dict, name: str, registry, hw: tuple[int, int],
     """A precomputed mask frame without decoding its PNG: both files, the PNG header (size,
     one channel, 8/16 bit, not truncated) and the whole JSON (classes in the prompt list)."""
     from panrecon_jax.data.readers import image_header
-    from panrecon_jax.perception.precomputed import read_instances
+    from panrecon_jax.perception.precomputed import read_instances, require_frame_files
 
-    for key in ("instance", "json"):
-        if not paths[key].is_file():
-            raise FileNotFoundError(f"{paths[key]}: missing for frame {name!r} (every frame "
-                                    f"needs <name>.instance.png and <name>.json)")
+    require_frame_files(paths, name)
     h = image_header(paths["instance"])
     if h.channels != 1 or h.bit_depth not in (8, 16):
         problems.add(f"{paths['instance']}: instance map must be a single-channel uint16 (or "

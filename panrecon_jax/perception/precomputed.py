@@ -41,6 +41,14 @@ def frame_paths(folder: str | Path, name: str) -> dict[str, Path]:
             "semantic": folder / f"{name}.semantic.png", "features": folder / f"{name}.npy"}
 
 
+def require_frame_files(paths: dict[str, Path], name: str) -> None:
+    """Name the missing file when a frame lacks its instance PNG or JSON (both are required)."""
+    for key in ("instance", "json"):
+        if not paths[key].is_file():
+            raise FileNotFoundError(f"{paths[key]}: missing for frame {name!r} (every frame "
+                                    f"needs <name>.instance.png and <name>.json)")
+
+
 def resolve_class(registry: ClassRegistry, word: str) -> int:
     """Class id of a class name or an exact prompt word; 0 when neither."""
     cid = registry.id_of(str(word))
@@ -116,10 +124,7 @@ def read_frame_labels(folder: str | Path, name: str, registry: ClassRegistry,
                       hw: tuple[int, int] | None = None) -> FrameLabels:
     """Read and validate one frame of the format above; hw = (H, W) expected, if known."""
     paths = frame_paths(folder, name)
-    for key in ("instance", "json"):
-        if not paths[key].is_file():
-            raise FileNotFoundError(f"{paths[key]}: missing for frame {name!r} (every frame "
-                                    f"needs <name>.instance.png and <name>.json)")
+    require_frame_files(paths, name)
     inst = _read_label_png(paths["instance"], hw, "instance map")
     ids, classes, scores = read_instances(paths["json"], registry)
     present = np.unique(inst[inst > 0])
