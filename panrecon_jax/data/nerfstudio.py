@@ -55,12 +55,8 @@ class NpyDepthReader:
         if raw.ndim != 2 or raw.dtype.kind not in "fiu":
             raise ValueError(f"{path}: depth must be a numeric [H, W] array, got {raw.dtype} "
                              f"{raw.shape}")
-        depth = raw.astype(np.float32) * np.float32(self.unit)
-        bad = ~np.isfinite(depth) | (depth < 0)
-        if self.depth_max > 0:
-            bad |= depth > self.depth_max
-        depth[bad] = 0.0
-        return depth
+        return readers.clear_invalid_depth(raw.astype(np.float32) * np.float32(self.unit),
+                                           self.depth_max)
 
 
 def _frame_intrinsics(meta: dict, frame: dict, path: Path, k: int) -> tuple[np.ndarray, tuple]:
@@ -126,10 +122,7 @@ def load_nerfstudio(folder: str | Path, *, classes: ClassRegistry | None = None,
                                                      max_frames=max_frames)]
     rgb_paths = [folder / frames[k]["file_path"] for k in order]
     depth_paths = [folder / frames[k]["depth_file_path"] for k in order]
-    lacking = [str(p) for p in rgb_paths + depth_paths if not p.is_file()]
-    if lacking:
-        raise FileNotFoundError(f"{path}: {len(lacking)} listed files are missing: "
-                                f"{lacking[:10]}")
+    readers.require_files(rgb_paths + depth_paths, path, "listed files")
     c2w = np.stack([_pose(frames[k], path, k) for k in order])
     npy = depth_paths[0].suffix.lower() == ".npy"
     reader = (NpyDepthReader(unit, depth_max) if npy

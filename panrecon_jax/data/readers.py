@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -52,20 +52,26 @@ def read_matrices(paths: Sequence[Path], shape: tuple[int, int], *, what: str) -
     return np.stack(out)
 
 
+def text_lines(path: Path, *, comment: str | None = None) -> Iterator[tuple[int, str]]:
+    """(1-based line number, stripped line) of each non-empty line not starting with `comment`."""
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if line and not (comment and line.startswith(comment)):
+            yield lineno, line
+
+
 def read_rows(path: str | Path, width: int, *, what: str) -> np.ndarray:
     """float64 [rows, width]: one record of `width` numbers per non-empty line."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: {what} file not found")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
+    for lineno, line in text_lines(path):
         try:
             row = [float(v) for v in line.split()]
         except ValueError:
             raise ValueError(f"{path}:{lineno}: {what}: expected {width} numbers, "
-                             f"got {line.strip()[:80]!r}") from None
+                             f"got {line[:80]!r}") from None
         if len(row) != width:
             raise ValueError(f"{path}:{lineno}: {what}: expected {width} numbers, got {len(row)}")
         rows.append(row)
@@ -85,6 +91,13 @@ def numbered_files(folder: Path, pattern: str) -> dict[int, Path]:
         if m:
             out[int(m.group(1))] = p
     return dict(sorted(out.items()))
+
+
+def require_files(paths: Sequence[Path], where: Path, what: str) -> None:
+    """Name the first missing files of a listing before any is read (`what`: 'listed files')."""
+    lacking = [str(p) for p in paths if not p.is_file()]
+    if lacking:
+        raise FileNotFoundError(f"{where}: {len(lacking)} {what} are missing: {lacking[:10]}")
 
 
 def frame_indices(n: int, *, stride: int = 1, max_frames: int = 0) -> np.ndarray:
@@ -264,6 +277,19 @@ class ColorReader:
         return img
 
 
+def clear_invalid_depth(depth: np.ndarray, depth_max: float,
+                        invalid: np.ndarray | None = None) -> np.ndarray:
+    """depth float32 [H, W] metres with non-finite, negative, > depth_max (if > 0) and
+    `invalid` (bool [H, W]) pixels set to 0 = no measurement, in place."""
+    bad = ~np.isfinite(depth) | (depth < 0)
+    if invalid is not None:
+        bad |= invalid
+    if depth_max > 0:
+        bad |= depth > depth_max
+    depth[bad] = 0.0
+    return depth
+
+
 @dataclasses.dataclass(frozen=True)
 class DepthPNGReader:
     """float32 [H, W] metres from an integer depth PNG of `scale` units per metre."""
@@ -288,13 +314,8 @@ class DepthPNGReader:
             raise ValueError(f"{path}: depth must be a single-channel 16-bit PNG, got "
                              f"{raw.dtype} of shape {raw.shape}")
         depth = raw.astype(np.float32) / np.float32(self.scale)
-        bad = ~np.isfinite(depth) | (depth < 0)
-        if self.invalid is not None:
-            bad |= raw == self.invalid
-        if self.depth_max > 0:
-            bad |= depth > self.depth_max
-        depth[bad] = 0.0
-        return depth
+        return clear_invalid_depth(depth, self.depth_max,
+                                   None if self.invalid is None else raw == self.invalid)
 
 
 def lookup(table: np.ndarray, ids: np.ndarray) -> np.ndarray:

@@ -42,10 +42,7 @@ def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
         raise FileNotFoundError(f"{path}: TUM list file not found (expected 'timestamp path' "
                                 f"lines, as rgb.txt / depth.txt)")
     stamps, files = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
+    for lineno, line in readers.text_lines(path, comment="#"):
         parts = line.split()
         try:
             stamps.append(float(parts[0]))
@@ -65,10 +62,7 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: TUM ground-truth trajectory not found")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
+    for lineno, line in readers.text_lines(path, comment="#"):
         try:
             row = [float(v) for v in line.split()]
         except ValueError:
@@ -160,10 +154,7 @@ def load_tum(folder: str | Path, *, classes: ClassRegistry | None = None, frame_
     keep = keep[readers.frame_indices(len(keep), stride=frame_stride, max_frames=max_frames)]
     rgb_paths = [folder / rgb_files[i] for i in keep]
     depth_paths = [folder / depth_files[to_depth[i]] for i in keep]
-    lacking = [str(p) for p in rgb_paths + depth_paths if not p.is_file()]
-    if lacking:
-        raise FileNotFoundError(f"{folder}: {len(lacking)} listed image files are missing: "
-                                f"{lacking[:10]}")
+    readers.require_files(rgb_paths + depth_paths, folder, "listed image files")
     hw = readers.image_hw(depth_paths[0])
     K = tum_intrinsics(folder, intrinsics)
     rgb = LazyFrames(rgb_paths, readers.ColorReader(*hw), (*hw, 3), np.uint8)
