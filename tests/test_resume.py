@@ -117,7 +117,28 @@ def test_a_damaged_checkpoint_is_detected_and_the_previous_one_used(config, room
     else:
         assert f"resuming at step 3 from {previous}" in text
     assert _final_bytes(tmp_path) == whole[1]
-    assert (tmp_path / "ckpt" / f".{newest.name}.damaged").is_file()
+    assert _damaged_files(tmp_path) == [f".{newest.name}.damaged"]  # "both": only the newest
+
+
+def _damaged_files(stage_dir):
+    return sorted(p.name for p in (stage_dir / "ckpt").glob(".*.damaged"))
+
+
+def test_only_the_newest_damaged_checkpoint_is_kept(config, room, tmp_path):
+    """Damage found by two resumes in a row leaves one .damaged file (the second one's)."""
+    lines = []
+    loop.train(config, 1, *room, tmp_path, until_step=6, progress=False)  # keeps steps 3 and 6
+    _truncate(loop.checkpoint_files(tmp_path)[0])
+    found = loop.load_newest_intact(tmp_path, fresh_state(config), log=lines.append)
+    assert found[1].name == "00000003.state.msgpack"
+    assert _damaged_files(tmp_path) == [".00000006.state.msgpack.damaged"]
+    loop.train(config, 1, *room, tmp_path, until_step=7, progress=False)  # keeps 6 and 7
+    _truncate(loop.checkpoint_files(tmp_path)[0])
+    found = loop.load_newest_intact(tmp_path, fresh_state(config), log=lines.append)
+    assert found[1].name == "00000006.state.msgpack"
+    assert _damaged_files(tmp_path) == [".00000007.state.msgpack.damaged"]
+    assert any("deleted the earlier damaged checkpoints ['.00000006.state.msgpack.damaged']"
+               in line for line in lines)
 
 
 def test_the_nan_hook_names_the_step_and_the_last_finite_checkpoint(room, tmp_path):

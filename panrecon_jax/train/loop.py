@@ -157,12 +157,25 @@ def _as_state(path: Path, host, raw: dict):
     return state
 
 
+def _set_aside(path: Path) -> tuple[Path, list[str]]:
+    """Rename a damaged checkpoint to .<name>.damaged and delete the stage's earlier damaged
+    files (one is kept for a post-mortem); returns (new path, names deleted)."""
+    aside = path.with_name(f".{path.name}.damaged")
+    earlier = sorted(p for p in path.parent.glob(".*.damaged") if p != aside)
+    path.replace(aside)
+    for old in earlier:
+        old.unlink(missing_ok=True)
+    return aside, [p.name for p in earlier]
+
+
 def load_newest_intact(workdir_stage: str | Path, template: TrainState, *,
                        log: Callable[[str], None] = tqdm.write) -> tuple[TrainState, Path] | None:
     """(state shaped like template, its path) of the newest intact checkpoint, or None.
 
     A damaged checkpoint is renamed to .<name>.damaged with a log line and the one before is
     tried; an intact one that does not fit the config raises ValueError (not a fallback).
+    Only the newest damaged file is kept per stage (older ones, of this or an earlier resume,
+    are deleted), so repeated damage does not fill the disk.
     """
     host = jax.device_get(template)
     meta = _read_meta(workdir_stage, log)
@@ -173,10 +186,15 @@ def load_newest_intact(workdir_stage: str | Path, template: TrainState, *,
             if damaged:
                 log(f"  resuming stage from the previous checkpoint {path}")
             return _as_state(path, host, raw), path
-        aside = path.with_name(f".{path.name}.damaged")
-        path.replace(aside)
+        if damaged:  # an older one is damaged too: the newer damaged file kept is enough
+            path.unlink()
+            log(f"  checkpoint {path} is damaged ({problem}) too: deleted")
+            continue
+        aside, dropped = _set_aside(path)
         damaged = True
         log(f"  checkpoint {path} is damaged ({problem}): moved aside to {aside.name}")
+        if dropped:
+            log(f"  deleted the earlier damaged checkpoints {dropped}")
     if damaged:
         log(f"  no intact checkpoint left in {Path(workdir_stage) / CKPT_DIR}: the stage starts "
             "over from step 0")
