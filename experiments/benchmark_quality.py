@@ -93,11 +93,15 @@ def input_quality(workdir: Path) -> dict:
     from panrecon_jax.data.load import load_scene
     from panrecon_jax.perception.quality import frame_quality
     from panrecon_jax.perception.stage import load_perception
-    from panrecon_jax.pipeline import load_run_config
+    from panrecon_jax.pipeline import load_run_config, scene_fingerprint
 
     config = load_run_config(workdir)
     registry = class_registry(config)
     scene = load_scene(config)
+    stored = json.loads((workdir / "scene_norm.json").read_text()).get("scene_sha256")
+    if stored is not None and stored != scene_fingerprint(scene):
+        raise RuntimeError(f"{workdir}: the scene its config makes today differs from the "
+                           "run's (a generator changed since): re-run it")
     train = scene.select(scene.split(int(config.data.test_every))[0])
     remap = registry.remap_table(train.classes)
     gt_sem = [remap[np.asarray(train.semantic[i], np.int64)] for i in range(train.num_frames)]
@@ -135,7 +139,10 @@ def summarize(per_seed: dict[int, dict]) -> dict:
 def markdown(table: dict, world: str, seeds: list[int]) -> str:
     """The table as Markdown: a row per metric, a column per scene (mean ± std, per seed)."""
     scenes = list(table)
-    lines = [f"World `{world}`, seeds {', '.join(map(str, seeds))}: mean ± std (per seed).", "",
+    done = sorted({int(x) for s in scenes for e in table[s].values() for x in e["per_seed"]})
+    missing = [x for x in seeds if x not in done]
+    lines = [f"World `{world}`, seeds {', '.join(map(str, done)) or 'none'}: mean ± std (per "
+             "seed)." + (f" Seeds {missing} have no finished run." if missing else ""), "",
              "| metric | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
     for key, label, unit in ROWS:
         if not any(key in table[s] for s in scenes):
@@ -160,6 +167,8 @@ def main() -> None:
     ap.add_argument("--world", default="honest", choices=sorted(WORLDS))
     ap.add_argument("--root", default="runs/benchmark", help="parent of the workdirs")
     ap.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    ap.add_argument("--no-run", action="store_true", help="only tabulate the finished "
+                    "workdirs (a run without eval/metrics.json is listed as missing)")
     ap.add_argument("overrides", nargs="*", help="extra --config.key=value for every run "
                     "(after --)")
     a = ap.parse_args()
@@ -174,7 +183,9 @@ def main() -> None:
         per_seed = {}
         for seed in seeds:
             try:
-                per_seed[seed] = collect(run_one(scene, seed, a.world, root, a.overrides))
+                workdir = (root / a.world / f"{scene}_s{seed}" if a.no_run
+                           else run_one(scene, seed, a.world, root, a.overrides))
+                per_seed[seed] = collect(workdir)
             except (RuntimeError, FileNotFoundError) as e:
                 failures.append(str(e))
                 print(f"error: {e}", file=sys.stderr)
