@@ -23,7 +23,8 @@ from panrecon_jax.train.batcher import TrainData
 out = {"devices": len(jax.devices())}
 for n in (1, 2):
     config = load_config("configs/smoke.py", {"train.devices": n, "train.log_every": 5,
-                                              "train.ckpt_every": 1000})
+                                              "train.ckpt_every": 1000,
+                                              "train.ckpt_every_s": 0.0})  # no timed records
     scene = load_scene(config)
     norm = scene.normalization()
     workdir = sys.argv[1] + f"/d{n}"
