@@ -254,3 +254,23 @@ def rendered_scene(frames: dict[str, np.ndarray], K: np.ndarray, c2w: np.ndarray
                  names=[f"{frame_prefix}-{i:06d}" for i in range(len(c2w))], classes=classes,
                  semantic=frames["semantic"], instance=frames["instance"], gt_mesh=gt_mesh,
                  name=name, outdoor=outdoor, source=source, offpath=offpath)
+
+
+def generated_scene(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray,
+                    c2w_off: np.ndarray | None, render, *, clearance_m: float, generator: str,
+                    seed: int, classes: ClassRegistry, gt_mesh, outdoor: bool,
+                    source: str) -> Scene:
+    """A generator's Scene: training views c2w [N, 4, 4] and off-path views [M, 4, 4] or None,
+    both checked for camera clearance and drawn by render(parts, K, c2w) -> frames."""
+    name = f"synthetic_{generator}"
+    check_camera_clearance(parts, c2w, clearance_m, generator, seed, "training")
+    frames = render(parts, K, c2w)
+    offpath = None
+    if c2w_off is not None:
+        check_camera_clearance(parts, c2w_off, clearance_m, generator, seed, "off-path")
+        offpath = rendered_scene(render(parts, K, c2w_off), K, c2w_off, frame_prefix="offpath",
+                                 classes=classes, gt_mesh=gt_mesh, name=f"{name}/offpath",
+                                 outdoor=outdoor, source=source)
+    return rendered_scene(frames, K, c2w, frame_prefix="frame", classes=classes,
+                          gt_mesh=gt_mesh, name=name, outdoor=outdoor, source=source,
+                          offpath=offpath)

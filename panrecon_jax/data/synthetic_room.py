@@ -531,22 +531,10 @@ def make_room(synthetic_cfg, *, seed: int) -> Scene:
     layout = room_layout(classes, rng)
     parts = prim.PartSet.pack(layout.parts)
     c2w = room_trajectory(n, layout)
-    raycast.check_camera_clearance(parts, c2w, CAMERA_CLEARANCE_M, "room", seed,
-                                   "training")
     K = raycast.intrinsics_from_fov(h, w, float(synthetic_cfg.fov_deg))
-    frames = raycast.render_frames(parts, K, c2w, h, w)
     mesh = prim.labelled_mesh(parts, max_edge=BASE_EDGE_M / 2 ** subdiv)
-    source = f"synthetic_room(seed={seed})"
-    offpath = None
-    if n_off:
-        c2w_off = offpath_poses(n_off, layout, parts, rng)
-        raycast.check_camera_clearance(parts, c2w_off, CAMERA_CLEARANCE_M, "room", seed,
-                                       "off-path")
-        off = raycast.render_frames(parts, K, c2w_off, h, w)
-        offpath = raycast.rendered_scene(off, K, c2w_off, frame_prefix="offpath",
-                                         classes=classes, gt_mesh=mesh,
-                                         name="synthetic_room/offpath", outdoor=False,
-                                         source=source)
-    return raycast.rendered_scene(frames, K, c2w, frame_prefix="frame", classes=classes,
-                                  gt_mesh=mesh, name="synthetic_room", outdoor=False,
-                                  source=source, offpath=offpath)
+    c2w_off = offpath_poses(n_off, layout, parts, rng) if n_off else None
+    return raycast.generated_scene(
+        parts, K, c2w, c2w_off, lambda p, k, c: raycast.render_frames(p, k, c, h, w),
+        clearance_m=CAMERA_CLEARANCE_M, generator="room", seed=seed, classes=classes,
+        gt_mesh=mesh, outdoor=False, source=f"synthetic_room(seed={seed})")

@@ -338,25 +338,13 @@ def make_street(synthetic_cfg, *, seed: int) -> Scene:
     style = street_style(rng, length)
     parts = prim.PartSet.pack(street_parts(classes, rng, style))
     c2w = street_trajectory(n, style, rng)
-    raycast.check_camera_clearance(parts, c2w, CAMERA_CLEARANCE_M, "street", seed,
-                                   "training")
     K = raycast.intrinsics_from_fov(h, w, float(synthetic_cfg.fov_deg))
-    frames = _render(parts, K, c2w, h, w, mode)
     mesh = prim.labelled_mesh(parts, max_edge=BASE_EDGE_M / 2 ** subdiv)
-    source = f"synthetic_street(seed={seed}, depth={mode})"
-    offpath = None
-    if n_off:
-        c2w_off = offpath_poses(n_off, style, parts, rng)
-        raycast.check_camera_clearance(parts, c2w_off, CAMERA_CLEARANCE_M, "street", seed,
-                                       "off-path")
-        off = _render(parts, K, c2w_off, h, w, mode)
-        offpath = raycast.rendered_scene(off, K, c2w_off, frame_prefix="offpath",
-                                         classes=classes, gt_mesh=mesh,
-                                         name="synthetic_street/offpath", outdoor=True,
-                                         source=source)
-    return raycast.rendered_scene(frames, K, c2w, frame_prefix="frame", classes=classes,
-                                  gt_mesh=mesh, name="synthetic_street", outdoor=True,
-                                  source=source, offpath=offpath)
+    c2w_off = offpath_poses(n_off, style, parts, rng) if n_off else None
+    return raycast.generated_scene(
+        parts, K, c2w, c2w_off, lambda p, k, c: _render(p, k, c, h, w, mode),
+        clearance_m=CAMERA_CLEARANCE_M, generator="street", seed=seed, classes=classes,
+        gt_mesh=mesh, outdoor=True, source=f"synthetic_street(seed={seed}, depth={mode})")
 
 
 def _render(parts: prim.PartSet, K, c2w: np.ndarray, h: int, w: int, mode: str) -> dict:
