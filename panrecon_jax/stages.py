@@ -274,8 +274,12 @@ def _depth_range(scene) -> tuple[float, float]:
 
 
 # ---- eval -------------------------------------------------------------------------------
-def _test_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
-    """Per test view 'rgb', 'semantic', 'instance' from the final field, as config.eval.render."""
+def _view_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
+    """Per view 'rgb', 'semantic', 'instance' from the final field, as config.eval.render.
+
+    Surface renders reuse the export's render of a view where it wrote one (the held-out
+    path views); other views (off-path) are traced here.
+    """
     from panrecon_jax.geometry.views import label_images, surface_render_fn
 
     how = str(r.config.eval.render)
@@ -287,7 +291,7 @@ def _test_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
     if how != "surface":
         raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")
     render_fn, out = None, []
-    for i, name in enumerate(test.names):
+    for i, name in enumerate(tqdm(test.names, desc="eval views", leave=False)):
         pred = _read_test_render(r.path("export", "renders"), name, test.height, test.width)
         if pred is None:  # export skipped, scaled, or files removed: trace the view here
             render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing,
@@ -339,20 +343,6 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
     return scores, (gt_sem, gt_ins)
 
 
-def _offpath_predictions(r, params, views, thing: np.ndarray) -> list[dict]:
-    """Per off-path view 'rgb', 'semantic', 'instance', rendered as config.eval.render."""
-    from panrecon_jax.geometry.views import label_images, surface_render_fn
-
-    ic = _instance_class(r)
-    if str(r.config.eval.render) == "volume":
-        return [label_images(params, views.K[i], views.c2w[i], views.height, views.width, r.norm,
-                             r.config.field, thing, instance_class=ic)
-                for i in range(views.num_frames)]
-    render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic)
-    return [render_fn(views.K[i], views.c2w[i], views.height, views.width)
-            for i in tqdm(range(views.num_frames), desc="off-path views", leave=False)]
-
-
 def run_eval(r) -> None:
     """Held-out test views rendered from the final field, and the exported mesh, against GT."""
     from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids
@@ -379,7 +369,7 @@ def run_eval(r) -> None:
     test = _test_scene(r)
     comparisons = {}
     if test.num_frames and test.has_labels:
-        preds = _test_predictions(r, params, test, thing)
+        preds = _view_predictions(r, params, test, thing)
         scores, gt = _view_scores(r, preds, test, protocol)
         metrics.update({k: scores[k] for k in VIEW_KEYS})
         details.update(pq_th=scores["pq_th"], pq_st=scores["pq_st"], per_class=scores["per_class"])
@@ -390,7 +380,7 @@ def run_eval(r) -> None:
                  "instance": preds[k]["instance"]})
     off = r.scene.offpath
     if off is not None and off.num_frames and off.has_labels:
-        preds = _offpath_predictions(r, params, off, thing)
+        preds = _view_predictions(r, params, off, thing)
         scores, _ = _view_scores(r, preds, off, protocol)
         metrics.update({f"offpath_{k}": scores[k] for k in VIEW_KEYS})
     if r.scene.gt_mesh is not None and r.scene.classes is not None:
