@@ -93,13 +93,12 @@ def input_quality(workdir: Path) -> dict:
     from panrecon_jax.data.load import load_scene
     from panrecon_jax.perception.quality import frame_quality
     from panrecon_jax.perception.stage import load_perception
-    from panrecon_jax.pipeline import load_run_config, scene_fingerprint
+    from panrecon_jax.pipeline import load_run_config, same_scene
 
     config = load_run_config(workdir)
     registry = class_registry(config)
     scene = load_scene(config)
-    stored = json.loads((workdir / "scene_norm.json").read_text()).get("scene_sha256")
-    if stored is not None and stored != scene_fingerprint(scene):
+    if same_scene(workdir, scene) is False:
         raise RuntimeError(f"{workdir}: the scene its config makes today differs from the "
                            "run's (a generator changed since): re-run it")
     train = scene.select(scene.split(int(config.data.test_every))[0])

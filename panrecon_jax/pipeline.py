@@ -294,15 +294,21 @@ def _print_summary(r: Run, metrics: dict, timings: dict, wall: float) -> None:
 OLD_RUN_VALUES = {"eval.render": "volume", "data.synthetic.sensor": "clean"}
 
 
+def same_scene(workdir: str | Path, scene: Scene) -> bool | None:
+    """Whether `scene` is the one the run in workdir was made from (its stored fingerprint);
+    None when the run kept no fingerprint (older runs)."""
+    path = Path(workdir) / "scene_norm.json"
+    stored = wd.read_json(path).get("scene_sha256") if path.is_file() else None
+    return None if stored is None else stored == scene_fingerprint(scene)
+
+
 def _check_same_scene(r: Run) -> None:
     """Refuse to re-score a run against a scene its config no longer makes (fingerprint)."""
-    path = r.path("scene_norm.json")
-    stored = wd.read_json(path).get("scene_sha256") if path.is_file() else None
-    if stored is None:
-        r.log(f"  warning: {path} has no scene fingerprint (a run from before it was kept): "
-              "cannot check that the scene is the one the run was made from")
-        return
-    if stored != scene_fingerprint(r.scene):
+    same = same_scene(r.dir, r.scene)
+    if same is None:
+        r.log(f"  warning: {r.path('scene_norm.json')} has no scene fingerprint (a run from "
+              "before it was kept): cannot check that the scene is the one the run was made from")
+    elif not same:
         raise UserInputError([f"{r.dir}: the scene its config.json makes today differs from "
                               f"the one the run was made from (frames, poses or images "
                               f"changed, e.g. a generator or loader update); re-run the "
