@@ -197,6 +197,12 @@ def get_config() -> ml_collections.ConfigDict:
     t.debug_nan_at_step = -1  # testing hook: the loss of this step is NaN (-1 = off)
     t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)
     t.devices = 1  # data-parallel devices: 1 = one, 0 = all local, n = the first n (rays sharded; train/parallel.py)
+    # multi-host training (train/distributed.py): jax.distributed over all processes' devices,
+    # each process holds its share of the frames, process 0 writes (README, "Several devices")
+    t.distributed = False
+    t.coordinator_address = ""  # host:port of process 0; "" = from SLURM / Open MPI / JAX_COORDINATOR_ADDRESS
+    t.num_processes = 0  # 0 = from the cluster environment (SLURM, Open MPI)
+    t.process_id = -1  # -1 = from the cluster environment (SLURM, Open MPI)
 
     # ---------------- geometry ----------------
     c.geometry = g = ml_collections.ConfigDict()

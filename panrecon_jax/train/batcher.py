@@ -91,6 +91,13 @@ class TrainData:
         num_instances: instance slots incl. 0; ids at or above it are an error here rather
         than a silent wrong target later.
         """
+        return jax.tree.map(jnp.asarray, self.host_arrays(norm, thing_mask=thing_mask,
+                                                          num_instances=num_instances))
+
+    def host_arrays(self, norm, *, thing_mask: np.ndarray | None = None,
+                    num_instances: int | None = None) -> "DeviceData":
+        """The checked DeviceData as host numpy arrays (to_device's arguments), so a multi-host
+        run can place each process's share of the frames itself (train/distributed.py)."""
         if self.has_labels:
             if thing_mask is None:
                 raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
@@ -104,18 +111,21 @@ class TrainData:
                                  f"field has {num_instances} instance slots (ids 0.."
                                  f"{num_instances - 1}); raise config.field.max_instances")
         return DeviceData(
-            rgb=jnp.asarray(self.rgb), depth=jnp.asarray(self.depth),
-            K=jnp.asarray(self.K, jnp.float32), c2w=jnp.asarray(self.c2w, jnp.float32),
-            center=jnp.asarray(norm.center, jnp.float32),
-            scale=jnp.asarray(norm.scale, jnp.float32),
-            semantic=None if self.semantic is None else jnp.asarray(self.semantic),
-            instance=None if self.instance is None else jnp.asarray(self.instance),
-            features=None if self.features is None else jnp.asarray(self.features),
-            is_thing=None if thing_mask is None else jnp.asarray(thing_mask))
+            rgb=self.rgb, depth=self.depth,
+            K=np.asarray(self.K, np.float32), c2w=np.asarray(self.c2w, np.float32),
+            center=np.asarray(norm.center, np.float32),
+            scale=np.asarray(norm.scale, np.float32),
+            semantic=self.semantic, instance=self.instance, features=self.features,
+            is_thing=None if thing_mask is None else np.asarray(thing_mask))
 
 
 class DeviceData(NamedTuple):
-    """The training frames as device arrays (a pytree argument of the step)."""
+    """The training frames as device arrays (a pytree argument of the step).
+
+    K / c2w hold the N frames; a multi-host run pads the per-frame pixel arrays (rgb, depth,
+    labels, features) to a multiple of the devices and shards them along frames, so
+    sample_batch counts frames by K, never by the pixel arrays.
+    """
 
     rgb: jax.Array  # uint8 [N, H, W, 3]
     depth: jax.Array  # float32 [N, H, W] metres
@@ -155,7 +165,7 @@ def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, di
     frame int32 [R] (the ray's frame: per-frame instance ids need it), and
     when the data has them semantic / instance int32 [R] and feature [R, D].
     """
-    n, height, width = data.depth.shape
+    n, (height, width) = data.K.shape[0], data.depth.shape[1:]  # depth may be padded
     flat = jax.random.randint(key, (batch,), 0, n * height * width, dtype=jnp.int32)
     frame = flat // (height * width)
     pix = flat % (height * width)

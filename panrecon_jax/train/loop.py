@@ -11,6 +11,8 @@ hence its ray batch (batcher.sample_batch), is fold_in(PRNGKey(seed), step) and 
 schedules run on the step, so the state is the whole position of the run. Metrics are pulled
 to the host every log_every steps and before every checkpoint, so a checkpoint is never of a
 non-finite state; a non-finite loss stops the run naming the step and the last checkpoint.
+With config.train.distributed (train/distributed.py) every process trains and process 0 alone
+writes the metrics and checkpoints; the others wait for it at the resume and at the end.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from tqdm import tqdm
 from panrecon_jax import workdir as wd
 from panrecon_jax.config import class_registry
 from panrecon_jax.field.model import add_label_branches, has_labels, init_field
-from panrecon_jax.train import parallel
+from panrecon_jax.train import distributed, parallel
 from panrecon_jax.train.batcher import TrainData
 from panrecon_jax.train.state import TrainState, init_state
 from panrecon_jax.train.step import make_train_step, optimizer_for, total_steps
@@ -257,6 +259,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     tests); a later call resumes. Raises NonFiniteLoss naming the step and the last
     checkpoint on NaN / inf. log: where resume and damaged-checkpoint lines go.
     """
+    distributed.initialize(config)  # before any JAX computation (a no-op unless distributed)
+    primary = distributed.is_primary()
+    if not primary:  # one voice: process 0 logs, shows progress and writes
+        log, progress = (lambda line: None), False
     workdir_stage = Path(workdir_stage)
     total = total_steps(config, stage)
     end = total if until_step is None else min(int(until_step), total)
@@ -266,12 +272,13 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                          "(TrainData.with_labels)")
     if stage == 1:  # stage 1 never sees labels, whatever data carries
         data = dataclasses.replace(data, semantic=None, instance=None, features=None)
-    device_data = data.to_device(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
+    host_data = data.host_arrays(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
                                  num_instances=int(config.field.max_instances))
     optimizer = optimizer_for(config, stage=stage)
     state = init_state(initial_params(config, stage, init_params=init_params), optimizer,
                        int(config.seed))
-    resumed = load_newest_intact(workdir_stage, state, log=log)
+    with distributed.primary_first("resume"):  # process 0 may set damaged checkpoints aside
+        resumed = load_newest_intact(workdir_stage, state, log=log)
     last_ckpt = None if resumed is None else (resumed[1], int(resumed[0].step))
     if resumed is not None:
         state = jax.tree.map(jnp.asarray, resumed[0])
@@ -282,9 +289,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
         if plane is not None:
             state = init_state(initial_params(config, stage, init_params=init_params,
                                               ground_plane=plane), optimizer, int(config.seed))
-    # several devices: state and frames on all of them, the step splits the rays
-    state, device_data = parallel.replicate((state, device_data),
-                                            parallel.ray_mesh(parallel.num_devices(config)))
+    # several devices: the state on all of them, the frames too (or split over the processes
+    # when distributed); the step splits the rays
+    state, device_data = parallel.place(config, state, host_data,
+                                        parallel.ray_mesh(parallel.num_devices(config)))
     start = int(state.step)
     if start >= end:
         return state.params
@@ -295,7 +303,8 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     nan_at = int(config.train.debug_nan_at_step)
     batch = int(config.train.batch_rays)
     metrics_path = workdir_stage / "metrics.jsonl"
-    _drop_records_after(metrics_path, start)  # steps a killed run logged past its checkpoint
+    if primary:
+        _drop_records_after(metrics_path, start)  # steps a killed run logged past its checkpoint
     last_good, window, t_window, timed = start, [], time.perf_counter(), 0
     t_ckpt = time.monotonic()
     bar = tqdm(total=total, initial=start, desc=f"stage {stage}", disable=not progress,
@@ -327,17 +336,20 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                 mean = {k: float(np.mean([r[k] for r in records])) for k in records[0]}
                 rate = batch * timed / max(now - t_window, 1e-9) if timed > 0 else 0.0
                 rec = {"step": step, **mean, "rays_per_s": rate}
-                wd.append_jsonl(metrics_path, rec)
+                if primary:
+                    wd.append_jsonl(metrics_path, rec)
                 bar.set_postfix({k: f"{mean[k]:.3g}" for k in ("loss", "depth", "color",
                                                                  "sdf_near", "eikonal")
                                  if k in mean} | {"rays/s": f"{rate:.0f}"}, refresh=False)
                 bar.update(step - last_good)
                 last_good, window, t_window, timed = step, [], time.perf_counter(), 0
                 if due_ckpt:
-                    last_ckpt = (save_checkpoint(workdir_stage, state), step)
+                    last_ckpt = (save_checkpoint(workdir_stage, state) if primary else
+                                 workdir_stage / CKPT_DIR / f"{step:08d}.state.msgpack", step)
                     t_ckpt = time.monotonic()
     finally:
         bar.close()
+    distributed.barrier(f"stage {stage} trained")  # the others wait for the last checkpoint
     return state.params
 
 

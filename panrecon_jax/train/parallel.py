@@ -6,7 +6,8 @@ frames are replicated over a one-axis `Mesh` ("rays"), and inside the jitted ste
 sampled batch of rays is constrained to be split along that axis, so every device renders
 and differentiates its share of the rays and XLA all-reduces the gradients. The program is
 the single-device one (same key, same rays), so the losses agree with one device up to
-float reduction order. The pipeline has no multi-host mode yet (README, "Several devices").
+float reduction order. With config.train.distributed the mesh spans every process's devices
+and the frames are sharded over them instead (train/distributed.py; README, "Several devices").
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -27,6 +29,10 @@ def num_devices(config) -> int:
     if want < 0:
         raise ValueError(f"config.train.devices must be >= 0 (0 = all), got {want}")
     n = have if want == 0 else want
+    if bool(config.train.distributed) and n != have:
+        raise ValueError(f"config.train.devices={want} with config.train.distributed: the mesh "
+                         f"spans all {have} devices of the {jax.process_count()} processes "
+                         "(set 0 = all)")
     if n > have:
         raise ValueError(f"config.train.devices={want} but only {have} devices exist "
                          f"({jax.devices()[0].platform}); on CPU, set XLA_FLAGS="
@@ -65,3 +71,17 @@ def shard_rays(tree, mesh: Mesh | None):
         return NamedSharding(mesh, PartitionSpec(AXIS) if np.ndim(x) else PartitionSpec())
 
     return jax.lax.with_sharding_constraint(tree, jax.tree.map(spec, tree))
+
+
+def place(config, state, host_data, mesh: Mesh | None):
+    """(state, DeviceData) where the step wants them; host_data: TrainData.host_arrays.
+
+    One process: both on the default device, or replicated over mesh. Distributed
+    (config.train.distributed, several devices): the state replicated over every process's
+    devices, the frames sharded along their frame axis (distributed.shard_frames).
+    """
+    if mesh is not None and bool(config.train.distributed):
+        from panrecon_jax.train import distributed
+
+        return distributed.replicate_global(state, mesh), distributed.shard_frames(host_data, mesh)
+    return replicate((state, jax.tree.map(jnp.asarray, host_data)), mesh)

@@ -1,0 +1,179 @@
+"""Multi-host training: jax.distributed from the cluster's environment, frames split over hosts.
+
+With `config.train.distributed` every process runs the one training program of train/step.py
+over a one-axis Mesh of all processes' devices (train/parallel.py). The train state is
+replicated; the per-frame pixel arrays (rgb, depth, labels, features) are padded to a
+multiple of the devices and sharded along frames, each process placing only its own share
+(`jax.make_array_from_process_local_data`). The step draws the batch with the key a single
+device would use and splits it along the rays, so each device renders and differentiates its
+share of the rays; fetching a ray's pixels from the frame shards moves only ray indices and
+the gathered values (local gathers and an all-reduce), never the frames. Hence the losses are
+one process's over the same global batch, up to float reduction order. Only process 0 writes
+(metrics, checkpoints: train/loop.py); the others wait for it at barriers.
+
+Train one stage of a run on every process (README, "Several devices"):
+
+  python -m panrecon_jax.train.distributed --stage 1 --config configs/smoke.py \
+      --workdir /shared/runs/smoke --config.train.distributed=True
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from panrecon_jax.errors import UserInputError
+
+# DeviceData fields with a leading frame axis that are sharded (K / c2w stay whole: small)
+FRAME_FIELDS = ("rgb", "depth", "semantic", "instance", "features")
+
+
+def initialize(config) -> None:
+    """Start jax.distributed once when config.train.distributed (before any JAX computation).
+
+    Unset keys (coordinator_address "", num_processes 0, process_id -1) come from the cluster
+    (SLURM, Open MPI) or JAX_COORDINATOR_ADDRESS, as jax.distributed.initialize finds them.
+    On CPU the cross-process collectives are gloo unless another implementation was chosen.
+    """
+    t = config.train
+    if not bool(t.distributed) or jax.distributed.is_initialized():
+        return
+    from jax._src import xla_bridge  # no public "has JAX started" query
+
+    if xla_bridge.backends_are_initialized():
+        raise UserInputError(
+            "config.train.distributed=True: jax.distributed must start before any JAX "
+            "computation, and JAX already ran in this process; train with `python -m "
+            "panrecon_jax.train.distributed` or call panrecon_jax.train.distributed."
+            "initialize(config) first")
+    if jax.config.jax_cpu_collectives_implementation is None:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(
+            coordinator_address=str(t.coordinator_address) or None,
+            num_processes=int(t.num_processes) or None,
+            process_id=None if int(t.process_id) < 0 else int(t.process_id))
+    except ValueError as e:  # nothing in the environment names the processes
+        raise UserInputError(
+            f"config.train.distributed=True but jax.distributed.initialize failed ({e}): "
+            "run under SLURM / Open MPI, or set config.train.coordinator_address (host:port "
+            "of process 0), config.train.num_processes and config.train.process_id") from None
+
+
+def is_primary() -> bool:
+    """Whether this process writes the run's files (process 0; always true on one process)."""
+    return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """Wait until every process got here (nothing to wait for on one process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+@contextlib.contextmanager
+def primary_first(name: str):
+    """Process 0 runs the block first (it may repair files); the others after it."""
+    if not is_primary():
+        barrier(name)
+    yield
+    if is_primary():
+        barrier(name)
+
+
+def replicate_global(tree, mesh: Mesh):
+    """Every leaf (the same value on every process) as one array replicated over mesh."""
+    sharding = NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(
+        lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)
+
+
+def process_frames(num_frames: int, mesh: Mesh) -> slice:
+    """The frames (of num_frames padded to a multiple of the mesh's devices) this process holds."""
+    padded = -(-num_frames // mesh.size) * mesh.size
+    index = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0])).addressable_devices_indices_map(
+        (padded,))
+    starts = sorted(int(s[0].start or 0) for s in index.values())
+    stops = sorted(int(padded if s[0].stop is None else s[0].stop) for s in index.values())
+    if any(a != b for a, b in zip(starts[1:], stops[:-1])):
+        raise RuntimeError(f"process {jax.process_index()}'s devices hold frames "
+                           f"{list(zip(starts, stops))}, not one contiguous block")
+    return slice(starts[0], stops[-1])
+
+
+def shard_frames(host, mesh: Mesh):
+    """DeviceData of numpy arrays (TrainData.host_arrays, all N frames) as global arrays.
+
+    FRAME_FIELDS [N, ...] are zero-padded to a multiple of the devices and sharded along
+    frames: this process transfers only its own block. The rest is replicated.
+    """
+    n = int(host.K.shape[0])
+    share = process_frames(n, mesh)
+    padded = -(-n // mesh.size) * mesh.size
+    frames = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+
+    def place(name, x):
+        if x is None:
+            return None
+        if name not in FRAME_FIELDS:
+            return replicate_global(x, mesh)
+        local = np.asarray(x[share.start:min(share.stop, n)])
+        pad = share.stop - share.start - local.shape[0]  # the padding frames of the last block
+        if pad:
+            local = np.concatenate([local, np.zeros((pad,) + local.shape[1:], local.dtype)])
+        return jax.make_array_from_process_local_data(frames, local, (padded,) + x.shape[1:])
+
+    return type(host)(**{k: place(k, v) for k, v in host._asdict().items()})
+
+
+def train_stage(config, stage: int) -> None:
+    """Train `stage` (1 or 2) of config's run on every process; process 0 holds the workdir.
+
+    Stage 1 trains the field only (the pipeline meshes it when it continues the run); stage 2
+    is the pipeline's stage function (it only trains), so the association must be done.
+    """
+    initialize(config)
+    from panrecon_jax import pipeline, stages
+    from panrecon_jax.train import loop
+    from panrecon_jax.train.batcher import TrainData
+    from panrecon_jax.workdir_lock import WorkdirLock
+
+    r = pipeline.checked_run(config)
+    with WorkdirLock(r.dir) if is_primary() else contextlib.nullcontext():
+        if stage == 1:
+            data = TrainData.from_scene(r.scene.select(r.split[0]))
+            loop.train(r.config, 1, data, r.norm, r.path("stage1"), progress=is_primary())
+        elif stage == 2:
+            stages.run_stage2(r)
+        else:
+            raise UserInputError(f"--stage must be 1 or 2, got {stage}")
+        barrier("train_stage done")  # process 0 keeps the lock until everyone finished
+
+
+def _main() -> None:
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flag = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
+                                                  lock_config=True)
+    workdir = flags.DEFINE_string("workdir", "", "Run folder (default runs/<config name>).")
+    stage = flags.DEFINE_integer("stage", 1, "The training stage to run: 1 or 2.")
+    flags.mark_flag_as_required("config")
+
+    def main(argv):
+        del argv
+        config = config_flag.value
+        if workdir.value:
+            config.workdir = workdir.value
+        train_stage(config, stage.value)
+
+    app.run(main)
+
+
+if __name__ == "__main__":
+    _main()

@@ -1,0 +1,136 @@
+"""Multi-host training (train.distributed): two processes on localhost give one process's losses.
+
+Two worker processes (one CPU device each, gloo collectives) train stage 2 of a tiny field
+(geometry, colour, labels, features: every per-frame array is sharded) together, each holding
+its block of the frames; one plain process trains the same config (the same global batch
+every step). The labels are random: this checks the arithmetic, not the method.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 4  # losses logged every 2 steps
+NUM_FRAMES = 15  # odd: the last process's frame block is padded
+
+# One training process: argv = process_id (-1 = plain, not distributed), port, workdir.
+SCRIPT = r"""
+import json, sys, time
+t_start = time.time()
+process_id, port, workdir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+overrides = {"train.log_every": 2, "train.ckpt_every": 1000, "train.ckpt_every_s": 0.0}
+if process_id >= 0:
+    overrides.update({"train.distributed": True, "train.devices": 0, "train.num_processes": 2,
+                      "train.process_id": process_id,
+                      "train.coordinator_address": f"127.0.0.1:{port}"})
+from panrecon_jax.config import load_config, class_registry
+config = load_config("configs/smoke.py", overrides)
+from panrecon_jax.train import distributed
+distributed.initialize(config)  # before the scene is loaded: that may run JAX
+import jax
+import numpy as np
+from panrecon_jax.data.load import load_scene
+from panrecon_jax.train import loop
+from panrecon_jax.train.batcher import TrainData
+
+scene = load_scene(config)
+print(f"scene at {time.time() - t_start:.1f} s", file=sys.stderr)
+norm = scene.normalization()
+data = TrainData.from_scene(scene, np.arange(NUM_FRAMES))
+rng = np.random.default_rng(0)  # random labels: the same in every process
+shape = data.depth.shape
+data = data.with_labels(rng.integers(0, class_registry(config).num_classes + 1, shape),
+                        rng.integers(0, 4, shape),
+                        rng.normal(size=shape[:1] + (6, 8, int(config.field.feature_dim))))
+out = {"process": jax.process_index(), "processes": jax.process_count(),
+       "devices": jax.device_count()}
+for stage in (2,):  # a fresh labelled field
+    t0 = time.time()
+    params = loop.train(config, stage, data, norm, f"{workdir}/stage{stage}", until_step=STEPS,
+                        progress=False)
+    if distributed.is_primary():
+        out[f"losses{stage}"] = [json.loads(l)["loss"]
+                                 for l in open(f"{workdir}/stage{stage}/metrics.jsonl")]
+    print(f"stage {stage}: {time.time() - t0:.1f} s", file=sys.stderr)
+    out[f"params{stage}"] = [float(np.asarray(x, np.float64).sum())
+                             for x in jax.tree.leaves(params)]
+host = data.host_arrays(norm, thing_mask=class_registry(config).thing_mask())
+mesh = loop.parallel.ray_mesh(loop.parallel.num_devices(config))
+placed = loop.parallel.place(config, None, host, mesh)[1]
+out["frames_held"] = [int(s.data.shape[0]) for s in placed.rgb.addressable_shards]
+print("@@" + json.dumps(out), flush=True)
+""".replace("NUM_FRAMES", str(NUM_FRAMES)).replace("STEPS", str(STEPS))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(process_id: int, port: int, workdir: Path) -> subprocess.Popen:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")  # one CPU device per process
+    return subprocess.Popen([sys.executable, "-c", SCRIPT, str(process_id), str(port),
+                             str(workdir)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _result(proc: subprocess.Popen) -> dict:
+    try:
+        stdout, stderr = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        stdout, stderr = proc.communicate()
+    assert proc.returncode == 0, stderr[-3000:]
+    return json.loads(next(l for l in stdout.splitlines() if l.startswith("@@"))[2:])
+
+
+@pytest.mark.slow
+def test_two_processes_on_localhost_give_the_losses_of_one(tmp_path):
+    from jax._src.lib import _jax  # the compiled extension: gloo is built in or not
+
+    if not hasattr(_jax, "make_gloo_tcp_collectives"):
+        pytest.skip("this jaxlib has no gloo CPU collectives (jax_cpu_collectives_implementation)")
+    port = _free_port()
+    # each process its own workdir: process 1 must write nothing at all
+    workers = [_start(i, port, tmp_path / f"p{i}") for i in (0, 1)]
+    one = _result(_start(-1, port, tmp_path / "one"))
+    p0, p1 = (_result(w) for w in workers)
+    assert (p0["process"], p1["process"]) == (0, 1)
+    assert p0["processes"] == p1["processes"] == 2 and p0["devices"] == 2
+    assert one["processes"] == 1 and one["devices"] == 1
+    # every process holds only its own block of frames: 15 frames padded to 2 x 8
+    assert p0["frames_held"] == p1["frames_held"] == [8]
+    for stage in (2,):
+        assert len(one[f"losses{stage}"]) == len(p0[f"losses{stage}"]) == STEPS // 2
+        np.testing.assert_allclose(p0[f"losses{stage}"], one[f"losses{stage}"],
+                                   rtol=1e-4, atol=1e-6)
+        # both processes end with the same (replicated) params, those of one process
+        np.testing.assert_allclose(p1[f"params{stage}"], p0[f"params{stage}"], rtol=0, atol=0)
+        np.testing.assert_allclose(p0[f"params{stage}"], one[f"params{stage}"],
+                                   rtol=1e-3, atol=1e-3)
+        assert (tmp_path / "p0" / f"stage{stage}" / "ckpt" / "meta.json").is_file()
+    assert not [p for p in (tmp_path / "p1").rglob("*") if p.is_file()]
+
+
+def test_distributed_needs_every_device_and_a_fresh_process():
+    from panrecon_jax.config import load_config
+    from panrecon_jax.errors import UserInputError
+    from panrecon_jax.train import distributed
+
+    import jax
+
+    jax.devices()  # JAX has started in this process: too late to join a cluster
+    config = load_config("configs/smoke.py", {"train.distributed": True, "train.devices": 1})
+    with pytest.raises(UserInputError, match="before any JAX computation"):
+        distributed.initialize(config)
+    config = load_config("configs/smoke.py", {"train.distributed": False})
+    distributed.initialize(config)  # off: nothing happens
+    assert distributed.is_primary()
