@@ -15,8 +15,9 @@ Layout of <workdir>/perception/ (frame files in the `precomputed` format, see th
     done.json                                  {frames, config_hash, classes, feature_shape,
                                                pca_explained}: written last, stage complete
 
-A re-run with the same config skips frames whose JSON exists (resume after a kill); a
-changed config (data, perception, seed) discards the old outputs first.
+A re-run with the same config skips frames whose JSON exists and whose files check out
+(`stored_frame_problem`: resume after a kill; a damaged file is recomputed, with a log line);
+a changed config (data, perception, seed) discards the old outputs first.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from tqdm import tqdm
 from panrecon_jax.config import class_registry
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import Scene
+from panrecon_jax.streaming import LazySequence, save_npy_frames
 from panrecon_jax.perception.features import PCA, fit_pca, sample_cells
 from panrecon_jax.perception.label_prep import FeatureModel, MaskModel, prepare_labels
 from panrecon_jax.perception.labels import FrameLabels
@@ -145,8 +147,14 @@ def run_perception(scene: Scene, config: ml_collections.ConfigDict,
     for i, name in enumerate(tqdm(scene.names, desc="perception", disable=None)):
         paths = frame_paths(out, name)
         raw_path = raw_dir / f"{name}.npy"
-        if paths["json"].is_file() and (feature_model is None or raw_path.is_file()):
-            continue
+        if paths["json"].is_file():
+            problem = stored_frame_problem(out, name, registry, (scene.height, scene.width),
+                                           raw_path if feature_model is not None else None,
+                                           bool(pcfg.overlays))
+            if problem is None:
+                continue
+            tqdm.write(f"  perception: recomputing frame {name!r}: {problem}")
+            paths["json"].unlink()  # the JSON marks a complete frame: not until rewritten
         rgb = np.asarray(scene.rgb[i])
         labels = frame_labels(mask_model, rgb, i, name, registry)
         if feature_model is not None:
@@ -171,6 +179,32 @@ def run_perception(scene: Scene, config: ml_collections.ConfigDict,
     return done
 
 
+def stored_frame_problem(out: Path, name: str, registry: ClassRegistry, hw: tuple[int, int],
+                         raw_path: Path | None, overlays: bool) -> str | None:
+    """Why a frame a killed run left (its JSON exists) cannot be trusted, or None if it can.
+
+    Decodes both label PNGs and checks their size (hw = (H, W)) and ids against the JSON
+    (read_frame_labels); the raw features' .npy header against its file size (memory-mapped,
+    not read) and the overlay's PNG end marker: a few ms a frame, far below its recompute.
+    """
+    from panrecon_jax.data.readers import image_header
+
+    paths = frame_paths(out, name)
+    if not paths["semantic"].is_file():
+        return f"{paths['semantic']} is missing"
+    try:
+        read_frame_labels(out, name, registry, hw)
+        if raw_path is not None:
+            feat = np.load(raw_path, mmap_mode="r")
+            if feat.ndim != 3 or feat.dtype != np.float16:
+                return f"{raw_path}: expected float16 [h, w, c], got {feat.dtype} {feat.shape}"
+        if overlays and not image_header(out / "overlays" / f"{name}.png").complete:
+            return f"{out / 'overlays' / f'{name}.png'}: truncated PNG"
+    except (OSError, ValueError) as e:  # unreadable, truncated, wrong size, ids not listed
+        return str(e)
+    return None
+
+
 def _reduce_features(out: Path, names: Sequence[str], fcfg: ml_collections.ConfigDict,
                      seed: int) -> tuple[PCA, tuple[int, ...]]:
     """Fit one PCA on a seeded sample of all frames' cells; write pca.npz and features.npy."""
@@ -186,21 +220,19 @@ def _reduce_features(out: Path, names: Sequence[str], fcfg: ml_collections.Confi
     samples = np.concatenate([np.load(p).reshape(h * w, c)[k] for p, k in zip(raw, picks)])
     pca = fit_pca(samples.astype(np.float32), int(fcfg.pca_dim))
     save_npz(out / "pca.npz", **pca.to_arrays())
-    shape = (len(names), h, w, pca.dim)
-    with atomic_path(out / "features.npy") as tmp:
-        mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape)
-        for k, p in enumerate(raw):
-            mm[k] = pca.transform(np.load(p)).astype(np.float16)
-        mm.flush()
-        del mm
+    shape = save_npy_frames(out / "features.npy", len(raw),  # a frame at a time
+                            lambda k: pca.transform(np.load(raw[k])).astype(np.float16),
+                            np.float16)
     return pca, shape
 
 
-def load_perception(workdir: str | Path, names: Sequence[str] | None = None
-                    ) -> tuple[list[FrameLabels], np.ndarray | None]:
+def load_perception(workdir: str | Path, names: Sequence[str] | None = None, *,
+                    lazy: bool = False) -> tuple[Sequence[FrameLabels], np.ndarray | None]:
     """(labels per frame, features float16 [N, h, w, D] or None) of a completed stage.
 
-    names: frames to load, in this order (default: all, in done.json order).
+    names: frames to load, in this order (default: all, in done.json order). lazy: labels
+    read from disk when indexed (streaming.LazySequence) and the features memory-mapped where
+    `names` is done.json's order (a long scene's frames are never all in memory).
     """
     out = Path(workdir) / "perception"
     done_path = out / "done.json"
@@ -215,13 +247,17 @@ def load_perception(workdir: str | Path, names: Sequence[str] | None = None
     missing = [n for n in names if n not in index]
     if missing:
         raise KeyError(f"{done_path}: frames {missing[:10]} were not processed by perception")
-    labels = [read_frame_labels(out, n, registry) for n in names]
+    labels = LazySequence(len(names), lambda k: read_frame_labels(out, names[k], registry))
+    if not lazy:
+        labels = list(labels)
     if done.get("feature_shape") is None:
         return labels, None
     feats = np.load(out / "features.npy", mmap_mode="r")
     if list(feats.shape) != list(done["feature_shape"]):
         raise ValueError(f"{out / 'features.npy'}: shape {feats.shape} != "
                          f"{done['feature_shape']} recorded in done.json")
+    if lazy and names == frames:
+        return labels, feats
     return labels, np.asarray(feats[[index[n] for n in names]])
 
 
