@@ -23,8 +23,11 @@ def _test_scene(r):
     return r.scene.select(r.split[1])
 
 
-def _depth_stack(scene) -> np.ndarray:
-    return np.asarray(scene.depth[:], np.float32)
+def _hole_share(depth) -> float:
+    """Share of pixels without depth (<= 0) of depth [N, H, W] m, read a frame at a time."""
+    holes = sum(int(np.count_nonzero(np.asarray(depth[i], np.float32) <= 0))
+                for i in range(len(depth)))
+    return holes / max(int(np.prod(depth.shape)), 1)
 
 
 # ---- perception -------------------------------------------------------------------------
@@ -106,8 +109,8 @@ def run_association(r) -> None:
 
     scene = _train_scene(r)
     mesh = load_mesh_ply(r.path("stage1", "mesh.ply"))
-    labels, _ = load_perception(r.dir, scene.names)
-    depth = _depth_stack(scene)
+    labels, _ = load_perception(r.dir, scene.names, lazy=True)
+    depth = scene.depth  # read a frame at a time where the loader is lazy (LazyFrames)
     rendered = _fallback_depth(r, scene, depth)
     result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes, r.config.association,
                        rendered_depth=rendered, gt_boxes_of=_gt_boxes(r))
@@ -137,7 +140,7 @@ def _gt_boxes(r) -> np.ndarray | None:
 
 def _fallback_depth(r, scene, depth: np.ndarray) -> np.ndarray | None:
     """The depth with its holes sphere-traced from the stage-1 field (None if it has none)."""
-    holes = float(np.mean(depth <= 0))
+    holes = _hole_share(depth)
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
     from panrecon_jax.geometry.views import fill_depth_holes
@@ -156,19 +159,26 @@ def run_stage2(r) -> None:
     from panrecon_jax.association.store import load_association
     from panrecon_jax.perception.stage import load_perception
     from panrecon_jax.train import loop
-    from panrecon_jax.train.batcher import TrainData
+    from panrecon_jax.train.batcher import TrainData, stack_frames
 
     scene = _train_scene(r)
     assoc = load_association(r.dir)
-    _, features = load_perception(r.dir, scene.names)
+    _, features = load_perception(r.dir, scene.names, lazy=True)  # features memory-mapped
     if features is not None and features.shape[-1] != int(r.config.field.feature_dim):
         raise ValueError(f"config.field.feature_dim={r.config.field.feature_dim} but perception "
                          f"wrote {features.shape[-1]}-d features "
                          f"(config.perception.features.pca_dim): set them equal")
+    if features is not None and bool(r.config.train.feature_unit_variance):
+        from panrecon_jax.perception.features import unit_variance_scale
+
+        scale = unit_variance_scale(features)
+        r.log(f"  distillation targets x {scale:.3g} (unit total variance)")
+        features = (features.astype(np.float32) * scale).astype(np.float16)
     # thing pixels of dropped (unmatched) masks carry instance 0: the step puts no loss there
-    data = TrainData.from_scene(scene).with_labels(
-        np.stack([f.semantic for f in assoc.associated]),
-        np.stack([f.instance for f in assoc.associated]), features)
+    frames = assoc.associated  # lazy: one frame's PNGs read at a time into the stack
+    both = stack_frames(len(frames), lambda f: np.stack([frames[f].semantic, frames[f].instance]),
+                        np.uint16)
+    data = TrainData.from_scene(scene).with_labels(both[:, 0], both[:, 1], features)
     init = loop.load_params(r.config, 1, r.path("stage1")) \
         if r.config.train.stage2_init == "stage1" else None
     loop.train(r.config, 2, data, r.norm, r.path("stage2"), init_params=init)
@@ -189,8 +199,9 @@ def run_export(r) -> None:
     thing = r.classes.thing_mask()
     params = _instances_from_head(r, params, np.asarray(mesh.vertices), thing)
     ic = _instance_class(r)
-    lab = vertex_labels(params, np.asarray(mesh.vertices), r.norm, r.config.field, thing,
-                        instance_class=ic)
+    lab = _mesh_labels(r, np.asarray(mesh.vertices), vertex_labels(
+        params, np.asarray(mesh.vertices), r.norm, r.config.field, thing, instance_class=ic),
+        thing)
     test = _test_scene(r) if len(r.split[1]) else _train_scene(r).select([0])
     views = {"K": test.K, "c2w": test.c2w, "names": test.names, "height": test.height,
              "width": test.width, "depth_range": _depth_range(test)}
@@ -202,6 +213,36 @@ def run_export(r) -> None:
         render_fn=render_fn, views=views, up=up_from_cameras(r.scene.c2w),
         scene=str(r.config.data.scene) or str(r.config.name))
     r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
+
+
+VERTEX_LABELS = ("field", "association")  # config.export.vertex_labels
+
+
+def _mesh_labels(r, vertices: np.ndarray, lab: dict, thing: np.ndarray) -> dict:
+    """lab ('semantic', 'instance' int32 [V] from the field) as config.export.vertex_labels.
+
+    association: each vertex [V, 3] m takes the association's class and 3D instance of its
+    nearest stage-1 vertex, the field's labels only where the association has no class
+    (measured in experiments/mesh_label_gap.py); per-frame methods have no 3D labels.
+    """
+    how = str(r.config.export.vertex_labels)
+    if how not in VERTEX_LABELS:
+        raise ValueError(f"config.export.vertex_labels: expected one of {VERTEX_LABELS}, "
+                         f"got {how!r}")
+    from panrecon_jax.association.associate import PER_FRAME_METHODS
+
+    if how == "field":
+        return lab
+    if str(r.config.association.method) in PER_FRAME_METHODS:
+        r.log("  per-frame association: no 3D labels, the mesh takes the field's")
+        return lab
+    from panrecon_jax.export.scannet import transfer_labels
+
+    a = wd.load_npz(r.path("association", "vertices.npz"))
+    cls, inst = transfer_labels(a["vertices"], vertices, a["vertex_class"], a["vertex_instance"])
+    sem = np.where(cls > 0, cls, lab["semantic"]).astype(np.int32)
+    ins = np.where(cls > 0, inst, lab["instance"])
+    return {**lab, "semantic": sem, "instance": np.where(thing[sem], ins, 0).astype(np.int32)}
 
 
 HEAD_INSTANCES = "instances.npz"  # export/: instances of the per-frame baselines' heads

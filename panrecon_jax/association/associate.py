@@ -25,6 +25,7 @@ import numpy as np
 
 from panrecon_jax.association import (graph, gt_boxes, linear_assignment, matching, superfaces,
                                       tracking, visibility)
+from panrecon_jax.streaming import LazySequence
 from panrecon_jax.perception.labels import FrameLabels
 
 METHODS = ("graph", "tracking", "linear_assignment", "contrastive", "gt_boxes")
@@ -40,8 +41,9 @@ class AssociationResult:
     vertex_instance: np.ndarray  # int32 [V], 0 = none, 1..N global ids
     vertex_class: np.ndarray  # int32 [V], semantic id (0 = unknown)
     instance_class: np.ndarray  # int32 [N + 1], class of each global id (index 0 = 0)
-    associated: list[FrameLabels]  # per frame: global ids, corrected semantics
-    instance_ignore: list[np.ndarray]  # per frame bool [H, W]: dropped masks, no instance loss
+    # per frame, lazy where it came from disk or was rewritten (streaming.LazySequence):
+    associated: Sequence[FrameLabels]  # global ids, corrected semantics
+    instance_ignore: Sequence[np.ndarray]  # bool [H, W]: dropped masks, no instance loss
     vertices: np.ndarray  # float64 [V, 3] m, the mesh the instances live on
     faces: np.ndarray  # int64 [F, 3]
     segment: np.ndarray | None = None  # int32 [V] superface of each vertex (graph method)
@@ -67,8 +69,8 @@ def _check_inputs(vertices, K, c2w, depth, labels, rendered_depth):
         raise ValueError(f"rendered_depth has {len(rendered_depth)} frames, labels {n}")
     if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
         raise ValueError(f"mesh vertices must be finite [V, 3], got {vertices.shape}")
-    for f, lab in enumerate(labels):
-        if not isinstance(lab, FrameLabels):
+    for f, lab in enumerate(labels if isinstance(labels, list) else ()):  # lazy: all read
+        if not isinstance(lab, FrameLabels):  # as FrameLabels, not read twice to check
             raise TypeError(f"labels[{f}] is {type(lab).__name__}, expected FrameLabels")
 
 
@@ -112,7 +114,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     faces = np.asarray(mesh.faces, np.int64)
     K = np.asarray(K, np.float64)
     c2w = np.asarray(c2w, np.float64)
-    labels = list(labels)
+    labels = labels if isinstance(labels, LazySequence) else list(labels)
     _check_inputs(vertices, K, c2w, depth, labels, rendered_depth)
     thing = np.asarray(classes.thing_mask(), bool)
     tol = float(config_assoc.visibility_tol_m)
@@ -165,9 +167,10 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     weights = superfaces.edge_weights(vertices, normals, edges)
     cut_weight = float(config_assoc.mask_cut_weight)
     if cut_weight > 0:
+        instances = LazySequence(len(labels), lambda f: labels[f].instance)
         weights = weights + cut_weight * superfaces.mask_cut_fraction(
-            vertices, edges, K, c2w, depth, [lab.instance for lab in labels], tol=tol,
-            stride=stride, rendered_depth=rendered_depth)
+            vertices, edges, K, c2w, depth, instances, tol=tol, stride=stride,
+            rendered_depth=rendered_depth)
     segment = superfaces.felzenszwalb_segments(vertices.shape[0], edges, weights,
                                                k=float(config_assoc.fh_k),
                                                min_size=int(config_assoc.fh_min_size))

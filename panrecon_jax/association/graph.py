@@ -100,7 +100,7 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
     c1 = thing.shape[0]
     n_frames = len(labels)
     node_semantic = np.zeros((s, c1), np.int64)
-    masks, hits, vis = [], [], []
+    masks, hits, vis, scores = [], [], [], []
     q0 = 0
     cols = visibility.columns(vertices)
     for f in range(n_frames):
@@ -125,6 +125,7 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
         to_q = np.zeros(m1, np.int64)  # per-frame id -> 1 + local mask index (0 = no mask)
         to_q[ids] = np.arange(1, ids.size + 1)
         masks.append(np.stack([np.full(ids.size, f), ids, lab.instance_class[ids]], 1))
+        scores.append(lab.instance_score[ids])
         cov = render >= 0
         node = render[cov]
         mq = to_q[inst[cov]]
@@ -142,9 +143,7 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
     masks = np.concatenate(masks) if masks else np.zeros((0, 3), np.int64)
     hits = np.concatenate(hits) if hits else np.zeros((0, 3), np.int64)
     vis = np.concatenate(vis) if vis else np.zeros((0, 4), np.int64)
-    score = (np.concatenate([labels[f].instance_score[thing_masks(labels[f], thing)]
-                             for f in range(n_frames)]).astype(np.float64)
-             if n_frames else np.zeros(0))
+    score = np.concatenate(scores).astype(np.float64) if n_frames else np.zeros(0)
     return Observations(
         num_nodes=s, num_frames=n_frames, mask_frame=masks[:, 0], mask_local=masks[:, 1],
         mask_class=masks[:, 2], mask_score=score, hit_mask=hits[:, 0], hit_node=hits[:, 1],

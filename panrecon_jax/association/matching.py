@@ -14,6 +14,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from panrecon_jax.association.graph import Observations
+from panrecon_jax.streaming import LazySequence
 from panrecon_jax.perception.labels import FrameLabels
 
 
@@ -119,35 +120,39 @@ def instance_classes(mask_instance: np.ndarray, mask_class: np.ndarray, mask_sco
 def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
                    mask_local: np.ndarray, mask_instance: np.ndarray, mask_score: np.ndarray,
                    instance_class: np.ndarray, *, class_vote: bool = True
-                   ) -> tuple[list[FrameLabels], list[np.ndarray]]:
+                   ) -> tuple[Sequence[FrameLabels], Sequence[np.ndarray]]:
     """Frames with global instance ids and corrected semantics, and their ignore masks.
 
     Matched masks take their 3D instance's id and class (class_vote=False: they keep
     perception's class, the paper's no-correction ablation); unmatched thing masks keep their
     semantic label but lose the instance (id 0) and are flagged in the ignore mask bool [H, W]
     (True: no instance loss there). instance_class: int [N + 1] of the global ids.
+    Both are lazy (streaming.LazySequence): a frame is rewritten when it is read, so a long
+    scene's frames are never all in memory.
     """
-    n1 = instance_class.shape[0]
     order = np.argsort(mask_frame, kind="stable")
     bounds = np.searchsorted(mask_frame[order], np.arange(len(labels) + 1))
-    out, ignore = [], []
     cls32 = instance_class.astype(np.int32)
-    for f, lab in enumerate(labels):
+
+    def frame(f: int) -> tuple[FrameLabels, np.ndarray]:
+        lab = labels[f]
         qs = order[bounds[f]:bounds[f + 1]]
         m1 = lab.num_instances + 1
         lut = np.zeros(m1, np.int64)
         lut[mask_local[qs]] = mask_instance[qs]
         thing = np.zeros(m1, bool)
         thing[mask_local[qs]] = True
-        score = np.zeros(n1, np.float32)
+        score = np.zeros(instance_class.shape[0], np.float32)
         hit = mask_instance[qs] > 0
         score[mask_instance[qs][hit]] = mask_score[qs][hit]
         inst = lut[lab.instance]
         sem = np.where((inst > 0) & class_vote, instance_class[inst], lab.semantic)
-        out.append(FrameLabels(semantic=sem.astype(np.uint16), instance=inst.astype(np.uint16),
-                               instance_class=cls32, instance_score=score))
-        ignore.append(thing[lab.instance] & (inst == 0))
-    return out, ignore
+        return (FrameLabels(semantic=sem.astype(np.uint16), instance=inst.astype(np.uint16),
+                            instance_class=cls32, instance_score=score),
+                thing[lab.instance] & (inst == 0))
+
+    both = LazySequence(len(labels), frame)
+    return both.map(lambda pair: pair[0]), both.map(lambda pair: pair[1])
 
 
 def stuff_class(semantic_counts: np.ndarray, thing: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ import trimesh
 from panrecon_jax import workdir as wd
 from panrecon_jax.association.associate import AssociationResult
 from panrecon_jax.data.classes import instance_palette
+from panrecon_jax.streaming import LazySequence
 from panrecon_jax.perception.labels import FrameLabels
 
 STAGE = "association"
@@ -79,7 +80,8 @@ def save_association(result: AssociationResult, workdir: str | os.PathLike) -> P
 
 
 def load_association(workdir: str | os.PathLike) -> AssociationResult:
-    """Read a complete association stage back (raises if done.json is missing)."""
+    """Read a complete association stage back (raises if done.json is missing); the frames'
+    labels and ignore masks are read when indexed (streaming.LazySequence)."""
     out = stage_dir(workdir)
     if not is_complete(workdir):
         raise FileNotFoundError(f"{out / DONE}: association stage is not complete "
@@ -91,14 +93,16 @@ def load_association(workdir: str | os.PathLike) -> AssociationResult:
     if scores.shape != (int(meta["frames"]), cls.shape[0]):
         raise ValueError(f"{out / 'scores.npz'}: instance_score {scores.shape} does not match "
                          f"{meta['frames']} frames x {cls.shape[0]} ids")
-    associated, ignore = [], []
-    for f in range(int(meta["frames"])):
-        inst = wd.read_image(out / "instance" / f"{f:05d}.png", unchanged=True)
-        sem = wd.read_image(out / "semantic" / f"{f:05d}.png", unchanged=True)
-        ign = wd.read_image(out / "ignore" / f"{f:05d}.png", unchanged=True)
-        associated.append(FrameLabels(semantic=sem, instance=inst, instance_class=cls,
-                                      instance_score=scores[f]))
-        ignore.append(ign > 0)
+
+    def frame_labels(f: int) -> FrameLabels:
+        read = lambda what: wd.read_image(out / what / f"{f:05d}.png", unchanged=True)
+        return FrameLabels(semantic=read("semantic"), instance=read("instance"),
+                           instance_class=cls, instance_score=scores[f])
+
+    frames = int(meta["frames"])  # read on access: a long scene's frames are never all held
+    associated = LazySequence(frames, frame_labels)
+    ignore = LazySequence(frames, lambda f: wd.read_image(out / "ignore" / f"{f:05d}.png",
+                                                          unchanged=True) > 0)
     sp = wd.load_npz(out / "superpoints.npz") if (out / "superpoints.npz").is_file() else None
     g = wd.load_npz(out / "graph.npz") if (out / "graph.npz").is_file() else None
     return AssociationResult(

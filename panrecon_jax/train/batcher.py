@@ -10,13 +10,44 @@ host transfer happens per step and every batch has the same shape.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
+from pathlib import Path
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from panrecon_jax.field.rays import Rays, camera_rays
+from panrecon_jax.streaming import release_pages, save_npy_frames
+
+
+def clean_depth(depth) -> np.ndarray:
+    """float32 depth m with non-finite and non-positive values set to 0 (= none)."""
+    depth = np.asarray(depth, np.float32)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
+def stack_frames(n: int, read: Callable[[int], np.ndarray], dtype,
+                 path: str | Path | None = None) -> np.ndarray:
+    """[n, ...] stack of read(0..n-1), filled one frame at a time (peak: the stack and one
+    frame, not a list of all of them beside it). path: written there as .npy a frame at a
+    time (streaming.save_npy_frames) and returned memory-mapped read-only."""
+    if path is not None:
+        save_npy_frames(path, n, read, dtype)
+        return np.load(path, mmap_mode="r")
+    if n < 1:
+        raise ValueError("stack_frames: no frames")
+    first = np.asarray(read(0), dtype)
+    out = np.empty((n, *first.shape), dtype)
+    out[0] = first
+    for k in range(1, n):
+        frame = np.asarray(read(k), dtype)
+        if frame.shape != first.shape:
+            raise ValueError(f"stack_frames: frame {k} has shape {frame.shape}, frame 0 "
+                             f"{first.shape}")
+        out[k] = frame
+    return out
 
 
 @dataclasses.dataclass
@@ -33,8 +64,10 @@ class TrainData:
     features: np.ndarray | None = None  # float16 [N, h, w, D] low-resolution feature maps
 
     def __post_init__(self):
-        self.rgb = np.asarray(self.rgb)
-        self.depth = np.asarray(self.depth, np.float32)
+        self.rgb = np.asanyarray(self.rgb)  # asany: a memmap stays one (no copy)
+        # a memmap (from_scene's cache_dir) was cleaned as it was written: not copied here
+        mapped = isinstance(self.depth, np.memmap) and self.depth.dtype == np.float32
+        self.depth = self.depth if mapped else clean_depth(self.depth)
         self.K = np.asarray(self.K, np.float64)
         self.c2w = np.asarray(self.c2w, np.float64)
         n = self.rgb.shape[0]
@@ -47,29 +80,39 @@ class TrainData:
         if self.K.shape != (n, 3, 3) or self.c2w.shape != (n, 4, 4):
             raise ValueError(f"TrainData.K must be [{n}, 3, 3] and c2w [{n}, 4, 4], got "
                              f"{self.K.shape} and {self.c2w.shape}")
-        self.depth = np.where(np.isfinite(self.depth) & (self.depth > 0), self.depth, 0.0
-                              ).astype(np.float32)
         for name in ("semantic", "instance"):
             arr = getattr(self, name)
             if arr is not None:
-                arr = np.asarray(arr)
+                arr = np.asanyarray(arr)
                 if arr.shape != self.depth.shape:
                     raise ValueError(f"TrainData.{name} must be [N, H, W] = {self.depth.shape}, "
                                      f"got {arr.shape}")
-                setattr(self, name, arr.astype(np.uint16))
+                setattr(self, name, arr.astype(np.uint16, copy=False))
         if self.features is not None:
-            f = np.asarray(self.features)
+            f = np.asanyarray(self.features)
             if f.ndim != 4 or f.shape[0] != n:
                 raise ValueError(f"TrainData.features must be [N, h, w, D] with N = {n}, "
                                  f"got {f.shape}")
-            self.features = f.astype(np.float16)
+            self.features = f.astype(np.float16, copy=False)
 
     @classmethod
-    def from_scene(cls, scene, indices=None) -> "TrainData":
-        """The frames `indices` (default: all) of a Scene, read into memory."""
+    def from_scene(cls, scene, indices=None, *, cache_dir: str | Path | None = None
+                   ) -> "TrainData":
+        """The frames `indices` (default: all) of a Scene, read into memory, or with
+        cache_dir streamed a frame at a time into cache_dir/rgb.npy, depth.npy and
+        memory-mapped from there (a long scene's frames are never all in memory)."""
         idx = np.arange(scene.num_frames) if indices is None else np.asarray(indices, np.int64)
-        return cls(rgb=np.asarray(scene.rgb[idx]), depth=np.asarray(scene.depth[idx], np.float32),
-                   K=scene.K[idx], c2w=scene.c2w[idx], names=[scene.names[i] for i in idx])
+        names = [scene.names[i] for i in idx]
+        if cache_dir is None:
+            return cls(rgb=np.asarray(scene.rgb[idx]),
+                       depth=np.asarray(scene.depth[idx], np.float32),
+                       K=scene.K[idx], c2w=scene.c2w[idx], names=names)
+        cache_dir = Path(cache_dir)
+        rgb = stack_frames(len(idx), lambda k: scene.rgb[int(idx[k])], np.uint8,
+                           cache_dir / "rgb.npy")
+        depth = stack_frames(len(idx), lambda k: clean_depth(scene.depth[int(idx[k])]),
+                             np.float32, cache_dir / "depth.npy")
+        return cls(rgb=rgb, depth=depth, K=scene.K[idx], c2w=scene.c2w[idx], names=names)
 
     def with_labels(self, semantic: np.ndarray, instance: np.ndarray,
                     features: np.ndarray | None = None) -> "TrainData":
@@ -139,6 +182,26 @@ class DeviceData(NamedTuple):
     is_thing: jax.Array | None = None  # bool [C + 1]
 
 
+def _feature_corners(u: jax.Array, v: jax.Array, h: int, w: int, height: int, width: int):
+    """Low-res cells (x0, y0, x1, y1) int32 [R] around full-res pixels (u, v) [R] and the
+    bilinear weights (ax, ay) float32 [R, 1]; pixel centres align: full-res u maps to
+    (u + 0.5) * w / W - 0.5 in a w-wide map."""
+    fx = jnp.clip((u + 0.5) * (w / width) - 0.5, 0.0, w - 1.0)
+    fy = jnp.clip((v + 0.5) * (h / height) - 0.5, 0.0, h - 1.0)
+    x0 = jnp.minimum(jnp.floor(fx), w - 2.0) if w > 1 else jnp.zeros_like(fx)
+    y0 = jnp.minimum(jnp.floor(fy), h - 2.0) if h > 1 else jnp.zeros_like(fy)
+    ax, ay = (fx - x0)[:, None], (fy - y0)[:, None]
+    x0i, y0i = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    return x0i, y0i, jnp.minimum(x0i + 1, w - 1), jnp.minimum(y0i + 1, h - 1), ax, ay
+
+
+def _blend(f00, f01, f10, f11, ax, ay) -> jax.Array:
+    """float32 [R, D] bilinear mix of the corner values [R, D] (row y0 / y1, column x0 / x1)."""
+    f = lambda a: a.astype(jnp.float32)
+    return ((1 - ay) * ((1 - ax) * f(f00) + ax * f(f01))
+            + ay * ((1 - ax) * f(f10) + ax * f(f11)))
+
+
 def bilinear_features(features: jax.Array, frame: jax.Array, u: jax.Array, v: jax.Array,
                       height: int, width: int) -> jax.Array:
     """float32 [R, D] of low-res maps features [N, h, w, D] at full-res pixel centres (u, v) [R].
@@ -146,16 +209,32 @@ def bilinear_features(features: jax.Array, frame: jax.Array, u: jax.Array, v: ja
     Pixel centres align: full-res u maps to (u + 0.5) * w / W - 0.5 in the low-res map.
     """
     _, h, w, _ = features.shape
-    fx = jnp.clip((u + 0.5) * (w / width) - 0.5, 0.0, w - 1.0)
-    fy = jnp.clip((v + 0.5) * (h / height) - 0.5, 0.0, h - 1.0)
-    x0 = jnp.minimum(jnp.floor(fx), w - 2.0) if w > 1 else jnp.zeros_like(fx)
-    y0 = jnp.minimum(jnp.floor(fy), h - 2.0) if h > 1 else jnp.zeros_like(fy)
-    ax, ay = (fx - x0)[:, None], (fy - y0)[:, None]
-    x0i, y0i = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    x1i, y1i = jnp.minimum(x0i + 1, w - 1), jnp.minimum(y0i + 1, h - 1)
-    f = lambda yy, xx: features[frame, yy, xx].astype(jnp.float32)
-    return ((1 - ay) * ((1 - ax) * f(y0i, x0i) + ax * f(y0i, x1i))
-            + ay * ((1 - ax) * f(y1i, x0i) + ax * f(y1i, x1i)))
+    x0i, y0i, x1i, y1i, ax, ay = _feature_corners(u, v, h, w, height, width)
+    return _blend(features[frame, y0i, x0i], features[frame, y0i, x1i],
+                  features[frame, y1i, x0i], features[frame, y1i, x1i], ax, ay)
+
+
+def draw_pixels(key: jax.Array, batch: int, n: int, height: int, width: int):
+    """(frame, v, u) int32 [batch]: pixels drawn uniformly (with replacement) over n frames."""
+    flat = jax.random.randint(key, (batch,), 0, n * height * width, dtype=jnp.int32)
+    frame = flat // (height * width)
+    pix = flat % (height * width)
+    return frame, pix // width, pix % width
+
+
+def _rays_and_targets(K, c2w, center, scale, frame, u, v, rgb, depth, semantic=None,
+                      instance=None, feature=None) -> tuple[Rays, dict]:
+    """The batch from the rays' pixels and their per-ray K [R, 3, 3], c2w [R, 4, 4] and
+    values (rgb uint8 [R, 3], depth [R] m, labels [R], feature float32 [R, D])."""
+    uv = jnp.stack([u, v], axis=-1).astype(jnp.float32)
+    origin, direction = camera_rays(K, c2w, uv, center, scale)
+    targets = {"rgb": rgb.astype(jnp.float32) / 255.0, "depth": depth, "frame": frame}
+    if semantic is not None:
+        targets["semantic"] = semantic.astype(jnp.int32)
+        targets["instance"] = instance.astype(jnp.int32)
+    if feature is not None:
+        targets["feature"] = feature
+    return Rays(origin, direction, depth, scale), targets
 
 
 def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, dict]:
@@ -166,19 +245,62 @@ def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, di
     when the data has them semantic / instance int32 [R] and feature [R, D].
     """
     n, (height, width) = data.K.shape[0], data.depth.shape[1:]  # depth may be padded
-    flat = jax.random.randint(key, (batch,), 0, n * height * width, dtype=jnp.int32)
-    frame = flat // (height * width)
-    pix = flat % (height * width)
-    v, u = pix // width, pix % width
-    uv = jnp.stack([u, v], axis=-1).astype(jnp.float32)
-    origin, direction = camera_rays(data.K[frame], data.c2w[frame], uv, data.center, data.scale)
-    depth = data.depth[frame, v, u]
-    targets = {"rgb": data.rgb[frame, v, u].astype(jnp.float32) / 255.0, "depth": depth,
-               "frame": frame}
-    if data.semantic is not None:
-        targets["semantic"] = data.semantic[frame, v, u].astype(jnp.int32)
-        targets["instance"] = data.instance[frame, v, u].astype(jnp.int32)
+    frame, v, u = draw_pixels(key, batch, n, height, width)
+    feature = None if data.features is None else bilinear_features(
+        data.features, frame, u.astype(jnp.float32), v.astype(jnp.float32), height, width)
+    labelled = data.semantic is not None
+    return _rays_and_targets(
+        data.K[frame], data.c2w[frame], data.center, data.scale, frame, u, v,
+        data.rgb[frame, v, u], data.depth[frame, v, u],
+        data.semantic[frame, v, u] if labelled else None,
+        data.instance[frame, v, u] if labelled else None, feature)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _draw_pixels_jit(key, batch, n, height, width):
+    return draw_pixels(key, batch, n, height, width)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _corners_jit(u, v, h, w, height, width):
+    return _feature_corners(u.astype(jnp.float32), v.astype(jnp.float32), h, w, height, width)
+
+
+def _gather(array: np.ndarray, *corners) -> list[jax.Array]:
+    """array[index] for each index tuple in `corners`, as device arrays; a memory-mapped
+    array's faulted-in pages are dropped afterwards (streaming.release_pages)."""
+    out = [jnp.asarray(np.asarray(array[index])) for index in corners]
+    release_pages(array)
+    return out
+
+
+def sample_batch_host(data: "TrainData", norm, key: jax.Array, batch: int
+                      ) -> tuple[Rays, dict]:
+    """`sample_batch`'s batch for the same key, read from host arrays (memory-mapped ones
+    stay on disk: only the drawn pixels and feature cells are read, and their pages dropped
+    after each gather), for frames too many to hold on the device. norm: SceneNorm. Same
+    rays and targets as sample_batch."""
+    n, height, width = data.depth.shape
+    frame, v, u = (np.asarray(a) for a in _draw_pixels_jit(key, batch, n, height, width))
+    pixel = (frame, v, u)
+    feature = None
     if data.features is not None:
-        targets["feature"] = bilinear_features(data.features, frame, u.astype(jnp.float32),
-                                               v.astype(jnp.float32), height, width)
-    return Rays(origin, direction, depth, data.scale), targets
+        _, h, w, _ = data.features.shape
+        x0, y0, x1, y1, ax, ay = _corners_jit(jnp.asarray(u), jnp.asarray(v), h, w, height,
+                                              width)
+        x0, y0, x1, y1 = (np.asarray(a) for a in (x0, y0, x1, y1))
+        cells = _gather(data.features, (frame, y0, x0), (frame, y0, x1), (frame, y1, x0),
+                        (frame, y1, x1))
+        feature = _blend_jit(*cells, ax, ay)
+    labelled = data.semantic is not None
+    return _assemble_jit(
+        jnp.asarray(data.K[frame], jnp.float32), jnp.asarray(data.c2w[frame], jnp.float32),
+        jnp.asarray(norm.center, jnp.float32), jnp.asarray(norm.scale, jnp.float32),
+        *(jnp.asarray(a) for a in (frame, u, v)), *_gather(data.rgb, pixel),
+        *_gather(data.depth, pixel),
+        *(_gather(data.semantic, pixel) if labelled else [None]),
+        *(_gather(data.instance, pixel) if labelled else [None]), feature)
+
+
+_blend_jit = jax.jit(_blend)
+_assemble_jit = jax.jit(_rays_and_targets)

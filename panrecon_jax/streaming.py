@@ -1,0 +1,87 @@
+"""Long scenes in bounded memory: lazy per-frame sequences and .npy files written a frame at a time.
+
+Per-frame labels of a long scene (5,000 frames of 640 x 480 are 6 GB as uint16 maps) are
+passed between stages as a `LazySequence`: a pass over the frames holds one frame at a time.
+Stacks too large to hold (stage 2's frames, perception's features) are written by
+`save_npy_frames` with plain file writes, not through a writable memory map, whose dirty
+pages would count in the writer's resident memory until the file is closed; they are read
+back memory-mapped (np.load(mmap_mode="r")), which reads only the pages indexed; a reader
+that gathers scattered pixels (the host batcher) calls `release_pages` after each gather, as
+the kernel maps up to 64 KB of cached file around every page touched (fault-around), so a few
+random batches would otherwise leave the whole file resident.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Callable, Generic, TypeVar
+
+import numpy as np
+
+T = TypeVar("T")
+U = TypeVar("U")
+
+
+class LazySequence(Sequence, Generic[T]):
+    """`length` items, item i = read(i); the last item read is kept, so reading the same
+    index twice in a row (e.g. two views of one computation, `map`) computes it once."""
+
+    def __init__(self, length: int, read: Callable[[int], T]):
+        self._length = int(length)
+        self._read = read
+        self._last: tuple[int, T] | None = None
+
+    def __len__(self) -> int:
+        return self._length
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(self._length))]
+        i = int(index)
+        if i < 0:
+            i += self._length
+        if not 0 <= i < self._length:
+            raise IndexError(f"index {index} out of range for {self._length} items")
+        if self._last is None or self._last[0] != i:
+            self._last = (i, self._read(i))
+        return self._last[1]
+
+    def map(self, fn: Callable[[T], U]) -> "LazySequence[U]":
+        """The lazy sequence of fn(item)."""
+        return LazySequence(self._length, lambda i: fn(self[i]))
+
+
+def save_npy_frames(path: str | os.PathLike, n: int, read: Callable[[int], np.ndarray],
+                    dtype) -> tuple[int, ...]:
+    """Write read(0..n-1) (equal shapes) as one .npy array [n, ...] of `dtype`, a frame at a
+    time and atomically (workdir.atomic_path); returns its shape."""
+    from panrecon_jax.workdir import atomic_path
+
+    if n < 1:
+        raise ValueError(f"{path}: no frames to write")
+    dtype = np.dtype(dtype)
+    first = np.asarray(read(0), dtype)
+    shape = (int(n), *first.shape)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(dtype),
+                                                     "fortran_order": False, "shape": shape})
+            for k in range(n):
+                frame = first if k == 0 else np.asarray(read(k), dtype)
+                if frame.shape != first.shape:
+                    raise ValueError(f"{path}: frame {k} has shape {frame.shape}, frame 0 "
+                                     f"{first.shape}")
+                f.write(np.ascontiguousarray(frame).tobytes())
+    return shape
+
+
+def release_pages(array: np.ndarray) -> None:
+    """Unmap the resident pages of a memory-mapped array (np.memmap or a view of one) from
+    this process (MADV_DONTNEED: the file and the page cache are untouched, the next read
+    faults them back in); a no-op for in-memory arrays."""
+    mapped = getattr(array, "_mmap", None)
+    if isinstance(mapped, mmap.mmap) and not mapped.closed:
+        mapped.madvise(mmap.MADV_DONTNEED)

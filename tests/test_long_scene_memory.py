@@ -1,0 +1,108 @@
+"""Long scenes in bounded memory: lazy labels through association, memory-mapped training
+frames, and the host batcher that reads only the drawn pixels (same batch as on device)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import assoc_scenes as sc
+from panrecon_jax.association import associate, load_association, save_association
+from panrecon_jax.config import load_config
+from panrecon_jax.data.scene import SceneNorm
+from panrecon_jax.streaming import LazySequence
+from panrecon_jax.perception.stage import load_perception, run_perception
+from panrecon_jax.train.batcher import (TrainData, sample_batch, sample_batch_host,
+                                        stack_frames)
+from perception_toy import CONFIGS, toy_config, toy_scene
+
+
+def test_lazy_sequence_reads_on_access_keeps_one_item():
+    reads = []
+    seq = LazySequence(4, lambda i: reads.append(i) or i * 10)
+    assert len(seq) == 4 and seq[1] == 10 and seq[1] == 10 and reads == [1]
+    assert seq[-1] == 30 and seq[1:3] == [10, 20] and list(seq) == [0, 10, 20, 30]
+    with pytest.raises(IndexError):
+        seq[4]
+    pair = LazySequence(2, lambda i: reads.append(i) or (i, -i))
+    reads.clear()
+    first, second = pair.map(lambda p: p[0]), pair.map(lambda p: p[1])
+    assert (first[1], second[1]) == (1, -1) and reads == [1]  # one computation, two views
+
+
+@pytest.mark.parametrize("method", ["graph", "tracking"])
+def test_association_of_lazy_frames_equals_lists(tmp_path, method):
+    cfg = load_config(str(CONFIGS / "smoke.py")).association
+    cfg.method = method
+    parts = sc.box_parts([(-0.3, 0.0, 0.2), (0.3, 0.0, 0.2)], [(0.25, 0.25, 0.2)] * 2,
+                         [sc.CHAIR, sc.TABLE])
+    c2w = sc.orbit(6)
+    mesh, K, depth, sem, inst = sc.render(parts, c2w)
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    eager = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    reads = []
+    lazy_labels = LazySequence(len(labels), lambda f: reads.append(f) or labels[f])
+    lazy_depth = LazySequence(len(depth), lambda f: depth[f])
+    lazy = associate(mesh, K, c2w, lazy_depth, lazy_labels, sc.CLASSES, cfg)
+    assert reads  # frames were read through the sequence, never copied into a list
+    for name in ("vertex_instance", "vertex_class", "instance_class"):
+        np.testing.assert_array_equal(getattr(lazy, name), getattr(eager, name))
+    save_association(lazy, tmp_path)
+    back = load_association(tmp_path)
+    assert isinstance(back.associated, LazySequence) and len(back.associated) == len(labels)
+    for a, b, ia, ib in zip(back.associated, eager.associated, back.instance_ignore,
+                            eager.instance_ignore):
+        for field in ("semantic", "instance", "instance_score"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+        np.testing.assert_array_equal(ia, ib)
+
+
+def test_lazy_perception_load_equals_eager(tmp_path):
+    config = toy_config()
+    scene = toy_scene(config)
+    run_perception(scene, config, tmp_path)
+    labels, feats = load_perception(tmp_path)
+    lazy_labels, lazy_feats = load_perception(tmp_path, lazy=True)
+    assert isinstance(lazy_labels, LazySequence) and isinstance(lazy_feats, np.memmap)
+    np.testing.assert_array_equal(np.asarray(lazy_feats), feats)
+    for a, b in zip(lazy_labels, labels):
+        np.testing.assert_array_equal(a.semantic, b.semantic)
+        np.testing.assert_array_equal(a.instance, b.instance)
+    _, sub = load_perception(tmp_path, scene.names[::-1], lazy=True)  # another order: a copy
+    np.testing.assert_array_equal(sub, feats[::-1])
+
+
+def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
+    config = toy_config()
+    scene = toy_scene(config)
+    n, h, w = scene.depth.shape
+    rng = np.random.default_rng(0)
+    sem = rng.integers(0, 4, (n, h, w)).astype(np.uint16)
+    ins = rng.integers(0, 3, (n, h, w)).astype(np.uint16)
+    feats = rng.normal(size=(n, 9, 12, 8)).astype(np.float16)
+    np.save(tmp_path / "features.npy", feats)
+    in_memory = TrainData.from_scene(scene).with_labels(sem, ins, feats)
+    mapped = TrainData.from_scene(scene, cache_dir=tmp_path / "cache")
+    both = stack_frames(n, lambda f: np.stack([sem[f], ins[f]]), np.uint16,
+                        tmp_path / "cache" / "labels.npy")
+    mapped = mapped.with_labels(both[:, 0], both[:, 1],
+                                np.load(tmp_path / "features.npy", mmap_mode="r"))
+    assert isinstance(mapped.rgb, np.memmap) and isinstance(mapped.depth, np.memmap)
+    for name in ("rgb", "depth", "semantic", "instance", "features"):
+        np.testing.assert_array_equal(np.asarray(getattr(mapped, name)),
+                                      getattr(in_memory, name))
+    norm = SceneNorm(np.array([0.1, -0.2, 1.0]), 2.5, np.full(3, -2.0), np.full(3, 2.0))
+    thing = np.array([False, False, True, True])
+    device = in_memory.to_device(norm, thing_mask=thing)
+    draw = jax.jit(sample_batch, static_argnums=2)
+    for step in range(3):
+        key = jax.random.fold_in(jax.random.PRNGKey(0), step)
+        rays, tgt = draw(device, key, 512)
+        host_rays, host_tgt = sample_batch_host(mapped, norm, key, 512)
+        assert set(tgt) == set(host_tgt) == {"rgb", "depth", "frame", "semantic", "instance",
+                                             "feature"}
+        for k in tgt:
+            np.testing.assert_array_equal(np.asarray(host_tgt[k]), np.asarray(tgt[k]), k)
+        for a, b in zip(host_rays, rays):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
