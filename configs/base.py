@@ -258,6 +258,10 @@ def get_config() -> ml_collections.ConfigDict:
     # thing pixels / vertices take their best instance and its class from the association's
     # vote, so an instance is one panoptic segment (ours; False: independent argmaxes)
     x.consistent_panoptic = True
+    # mesh vertex labels: field = the heads at the vertex; association = the association's
+    # 3D class and instance of the nearest stage-1 vertex, the field's where it has no class
+    # (ours: experiments/mesh_label_gap.py; per-frame baselines have no 3D labels: field)
+    x.vertex_labels = "association"
     x.viewer = True  # export/viewer.html: self-contained three.js page (export/viewer.py)
     x.viewer_max_faces = 150_000  # the page's mesh is decimated above this (about 4 MB of HTML)
     x.scannet = True  # export/scannet/: ScanNet benchmark label files (export/scannet.py)

@@ -193,8 +193,9 @@ def run_export(r) -> None:
     thing = r.classes.thing_mask()
     params = _instances_from_head(r, params, np.asarray(mesh.vertices), thing)
     ic = _instance_class(r)
-    lab = vertex_labels(params, np.asarray(mesh.vertices), r.norm, r.config.field, thing,
-                        instance_class=ic)
+    lab = _mesh_labels(r, np.asarray(mesh.vertices), vertex_labels(
+        params, np.asarray(mesh.vertices), r.norm, r.config.field, thing, instance_class=ic),
+        thing)
     test = _test_scene(r) if len(r.split[1]) else _train_scene(r).select([0])
     views = {"K": test.K, "c2w": test.c2w, "names": test.names, "height": test.height,
              "width": test.width, "depth_range": _depth_range(test)}
@@ -206,6 +207,36 @@ def run_export(r) -> None:
         render_fn=render_fn, views=views, up=up_from_cameras(r.scene.c2w),
         scene=str(r.config.data.scene) or str(r.config.name))
     r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
+
+
+VERTEX_LABELS = ("field", "association")  # config.export.vertex_labels
+
+
+def _mesh_labels(r, vertices: np.ndarray, lab: dict, thing: np.ndarray) -> dict:
+    """lab ('semantic', 'instance' int32 [V] from the field) as config.export.vertex_labels.
+
+    association: each vertex [V, 3] m takes the association's class and 3D instance of its
+    nearest stage-1 vertex, the field's labels only where the association has no class
+    (measured in experiments/mesh_label_gap.py); per-frame methods have no 3D labels.
+    """
+    how = str(r.config.export.vertex_labels)
+    if how not in VERTEX_LABELS:
+        raise ValueError(f"config.export.vertex_labels: expected one of {VERTEX_LABELS}, "
+                         f"got {how!r}")
+    from panrecon_jax.association.associate import PER_FRAME_METHODS
+
+    if how == "field":
+        return lab
+    if str(r.config.association.method) in PER_FRAME_METHODS:
+        r.log("  per-frame association: no 3D labels, the mesh takes the field's")
+        return lab
+    from panrecon_jax.export.scannet import transfer_labels
+
+    a = wd.load_npz(r.path("association", "vertices.npz"))
+    cls, inst = transfer_labels(a["vertices"], vertices, a["vertex_class"], a["vertex_instance"])
+    sem = np.where(cls > 0, cls, lab["semantic"]).astype(np.int32)
+    ins = np.where(cls > 0, inst, lab["instance"])
+    return {**lab, "semantic": sem, "instance": np.where(thing[sem], ins, 0).astype(np.int32)}
 
 
 HEAD_INSTANCES = "instances.npz"  # export/: instances of the per-frame baselines' heads
