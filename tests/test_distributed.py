@@ -120,17 +120,22 @@ def test_two_processes_on_localhost_give_the_losses_of_one(tmp_path):
     assert not [p for p in (tmp_path / "p1").rglob("*") if p.is_file()]
 
 
-def test_distributed_needs_every_device_and_a_fresh_process():
+def test_distributed_refuses_a_late_start_and_a_part_of_the_devices():
+    import jax
+
     from panrecon_jax.config import load_config
     from panrecon_jax.errors import UserInputError
-    from panrecon_jax.train import distributed
-
-    import jax
+    from panrecon_jax.train import distributed, parallel
 
     jax.devices()  # JAX has started in this process: too late to join a cluster
     config = load_config("configs/smoke.py", {"train.distributed": True, "train.devices": 1})
     with pytest.raises(UserInputError, match="before any JAX computation"):
         distributed.initialize(config)
+    have = len(jax.devices())
+    config = load_config("configs/smoke.py", {"train.distributed": True,
+                                              "train.devices": have + 1})
+    with pytest.raises(ValueError, match="spans all"):
+        parallel.num_devices(config)
     config = load_config("configs/smoke.py", {"train.distributed": False})
-    distributed.initialize(config)  # off: nothing happens
+    distributed.initialize(config)  # off: nothing happens, this process is the only one
     assert distributed.is_primary()

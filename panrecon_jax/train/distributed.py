@@ -137,21 +137,23 @@ def train_stage(config, stage: int) -> None:
     Stage 1 trains the field only (the pipeline meshes it when it continues the run); stage 2
     is the pipeline's stage function (it only trains), so the association must be done.
     """
+    if stage not in (1, 2):
+        raise UserInputError(f"--stage must be 1 or 2, got {stage}")
     initialize(config)
     from panrecon_jax import pipeline, stages
     from panrecon_jax.train import loop
     from panrecon_jax.train.batcher import TrainData
     from panrecon_jax.workdir_lock import WorkdirLock
 
-    r = pipeline.checked_run(config)
+    r = pipeline.checked_run(config, log=print if is_primary() else (lambda line: None))
     with WorkdirLock(r.dir) if is_primary() else contextlib.nullcontext():
+        with primary_first("scene norm"):  # process 0 writes scene_norm.json, the others read it
+            norm = r.norm
         if stage == 1:
             data = TrainData.from_scene(r.scene.select(r.split[0]))
-            loop.train(r.config, 1, data, r.norm, r.path("stage1"), progress=is_primary())
-        elif stage == 2:
-            stages.run_stage2(r)
+            loop.train(r.config, 1, data, norm, r.path("stage1"), progress=is_primary())
         else:
-            raise UserInputError(f"--stage must be 1 or 2, got {stage}")
+            stages.run_stage2(r)
         barrier("train_stage done")  # process 0 keeps the lock until everyone finished
 
 
