@@ -25,6 +25,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.scene = ""  # e.g. scene0087_02 for ScanNet, 2013_05_28_drive_0000_sync for KITTI-360
     d.frame_stride = 1
     d.max_frames = 0  # 0 = all frames
+    d.first_frame = 0  # kitti360: the segment starts at this frame number (file 0000000250 = 250); earlier frames are skipped before stride / max_frames (ours)
     d.depth_scale = 1000.0  # raw depth units per metre for PNG depth (ScanNet, 7-Scenes)
     d.depth_max = 0.0  # metres; depth beyond is dropped (0 = keep all)
     # (fx, fy, cx, cy) pixels at the loaded (depth) resolution, replacing the loader's own K;

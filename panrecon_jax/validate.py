@@ -138,11 +138,15 @@ def config_problems(config) -> list[str]:
     d = config.data
     for key, ok, expected in (("frame_stride", d.frame_stride >= 1, ">= 1"),
                               ("max_frames", d.max_frames >= 0, ">= 0 (0 = all)"),
+                              ("first_frame", d.first_frame >= 0, ">= 0 (a frame number)"),
                               ("depth_scale", d.depth_scale > 0, "> 0 raw units per metre"),
                               ("depth_max", d.depth_max >= 0, ">= 0 m (0 = keep all)"),
                               ("test_every", d.test_every >= 0, ">= 0 (0 = no test views)")):
         if not ok:
             out.append(f"config.data.{key}={_value(config, 'data.' + key)!r}: expected {expected}")
+    if d.first_frame and d.source != "kitti360":
+        out.append(f"config.data.first_frame={d.first_frame!r} selects a kitti360 segment; "
+                   f"config.data.source={d.source!r} has no segments (set it to 0)")
     plane = config.field.ground_plane
     if isinstance(plane, (tuple, list)) and len(plane) not in (0, 4):
         out.append(f"config.field.ground_plane={tuple(plane)!r}: expected () or "

@@ -12,6 +12,9 @@ Layout under the dataset root (frame f as 10 digits):
                                                         = semanticId * 1000 + id
 Frames without a pose or a scan are skipped. Depth is the z of the scan points projected
 into the rectified camera (velo -> cam0 -> R_rect -> P_rect), the nearest point per pixel.
+A segment is chosen by frame number: `first_frame` (config.data.first_frame) drops the frames
+numbered below it, then frame_stride and max_frames (e.g. 200) apply. `save_kitti360` writes a
+Scene in this layout (test folders).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 from panrecon_jax.data import readers
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import LazyFrames, Scene
+from panrecon_jax.workdir import write_bytes, write_png
 
 # KITTI-360 semantic ids -> label names (kitti360scripts/helpers/labels.py).
 KITTI360_LABELS = {
@@ -102,14 +106,23 @@ class LidarDepthReader:
     width: int
     depth_max: float = 0.0
 
-    def __call__(self, path: Path) -> np.ndarray:
+    def file_problem(self, path: Path) -> str | None:
+        """What is wrong with the scan file (readers.stack_problems: it is not an image)."""
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: Velodyne scan not found")
+            return "Velodyne scan not found"
+        size = path.stat().st_size
+        if size % 16:
+            return (f"Velodyne scan must hold float32 x y z reflectance records (a multiple "
+                    f"of 16 bytes), got {size} bytes")
+        return None
+
+    def __call__(self, path: Path) -> np.ndarray:
+        path = Path(path)
+        problem = self.file_problem(path)
+        if problem:
+            raise (FileNotFoundError if not path.is_file() else ValueError)(f"{path}: {problem}")
         raw = np.fromfile(path, dtype=np.float32)
-        if raw.size % 4:
-            raise ValueError(f"{path}: Velodyne scan must hold float32 x y z reflectance "
-                             f"records (a multiple of 4 floats), got {raw.size} floats")
         return project_lidar(raw.reshape(-1, 4), self.velo_to_rect, self.K,
                              (self.height, self.width), depth_max=self.depth_max)
 
@@ -122,9 +135,22 @@ def label_table(classes: ClassRegistry) -> np.ndarray:
     return table
 
 
+def segment_start(frames: list[int], first_frame: int, *, where: str) -> list[int]:
+    """The frame numbers of `frames` (ascending) from `first_frame` on (config.data.first_frame)."""
+    if first_frame < 0:
+        raise ValueError(f"config.data.first_frame must be >= 0, got {first_frame}")
+    kept = [f for f in frames if f >= first_frame]
+    if not kept:
+        raise ValueError(f"{where}: config.data.first_frame={first_frame} is past the last "
+                         f"usable frame ({frames[0]}..{frames[-1]} have a pose and a scan)")
+    return kept
+
+
 def load_kitti360(root: str | Path, sequence: str, *, classes: ClassRegistry | None = None,
-                  frame_stride: int = 1, max_frames: int = 0, depth_max: float = 0.0) -> Scene:
-    """A KITTI-360 sequence as a lazy outdoor Scene (sparse LiDAR depth)."""
+                  frame_stride: int = 1, max_frames: int = 0, depth_max: float = 0.0,
+                  first_frame: int = 0) -> Scene:
+    """A KITTI-360 sequence (the segment from frame number `first_frame` on) as a lazy outdoor
+    Scene (sparse LiDAR depth)."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: KITTI-360 root folder not found")
@@ -158,6 +184,7 @@ def load_kitti360(root: str | Path, sequence: str, *, classes: ClassRegistry | N
                       stacklevel=2)
     if not frames:
         raise ValueError(f"{root}/{sequence}: no image has both a pose and a Velodyne scan")
+    frames = segment_start(frames, first_frame, where=f"{root}/{sequence}")
     frames = np.array(frames)[readers.frame_indices(len(frames), stride=frame_stride,
                                                     max_frames=max_frames)]
     names = [f"{f:010d}" for f in frames]
@@ -182,3 +209,84 @@ def load_kitti360(root: str | Path, sequence: str, *, classes: ClassRegistry | N
     return Scene(rgb=rgb, depth=depth, K=K, c2w=np.stack([poses[f] for f in frames]),
                  names=names, classes=classes, semantic=semantic, instance=instance,
                  name=sequence, outdoor=True, source=str(root))
+
+
+# A KITTI-like rig for written folders: camera 0 (x right, y down, z forward) to the Velodyne
+# (x forward, y left, z up), mounted 0.8 m ahead and 0.3 m above, with a small rectification.
+WRITER_CAM_TO_VELO = np.array([[0.0, 0.0, 1.0, 0.8], [-1.0, 0.0, 0.0, 0.0],
+                               [0.0, -1.0, 0.0, 0.3], [0.0, 0.0, 0.0, 1.0]])
+WRITER_R_RECT = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.01), -np.sin(0.01)],
+                          [0.0, np.sin(0.01), np.cos(0.01)]])
+
+
+def _numbers(values: np.ndarray) -> str:
+    return " ".join(f"{v:.17g}" for v in np.asarray(values, np.float64).ravel())
+
+
+def lidar_points(depth: np.ndarray, K: np.ndarray, rect_to_velo: np.ndarray) -> np.ndarray:
+    """float32 [P, 4] Velodyne records (x y z reflectance 0) of the pixels with depth > 0.
+
+    depth: float [H, W] z-depth m; the points are the pixel centres at that depth, so
+    `project_lidar` puts each one back on its pixel; rect_to_velo: float [4, 4].
+    """
+    v, u = np.nonzero(np.asarray(depth) > 0)
+    z = np.asarray(depth, np.float64)[v, u]
+    pix = np.stack([u, v, np.ones_like(u)], axis=1).astype(np.float64)
+    rect = (pix @ np.linalg.inv(np.asarray(K, np.float64)).T) * z[:, None]
+    velo = rect @ rect_to_velo[:3, :3].T + rect_to_velo[:3, 3]
+    return np.hstack([velo, np.zeros((len(z), 1))]).astype(np.float32)
+
+
+def save_kitti360(scene: Scene, root: str | Path, sequence: str, *,
+                  first_number: int = 0) -> Path:
+    """Write `scene` in the KITTI-360 layout above (frames numbered from first_number); root.
+
+    One K for all frames (P_rect_00); depth becomes Velodyne points through the WRITER_* rig;
+    labels (by class name, instances as KITTI semanticId * 1000 + id) when the scene has them.
+    """
+    root = Path(root)
+    K = np.asarray(scene.K, np.float64)
+    if not np.allclose(K, K[:1], rtol=0, atol=1e-9):
+        raise ValueError(f"{root}: KITTI-360 has one P_rect_00, but the scene's frames have "
+                         f"different K")
+    rect = np.eye(4)
+    rect[:3, :3] = WRITER_R_RECT
+    rect_to_velo = WRITER_CAM_TO_VELO @ np.linalg.inv(rect)
+    P = np.hstack([K[0], np.zeros((3, 1))])
+    write_bytes(root / "calibration" / "perspective.txt", (
+        f"S_rect_00: {scene.width} {scene.height}\nP_rect_00: {_numbers(P)}\n"
+        f"R_rect_00: {_numbers(WRITER_R_RECT)}\n").encode())
+    write_bytes(root / "calibration" / "calib_cam_to_velo.txt",
+                (_numbers(WRITER_CAM_TO_VELO[:3]) + "\n").encode())
+    numbers = first_number + np.arange(scene.num_frames)
+    write_bytes(root / "data_poses" / sequence / "cam0_to_world.txt", "".join(
+        f"{n} {_numbers(c2w)}\n" for n, c2w in zip(numbers, scene.c2w)).encode())
+    kitti_id = _kitti_ids(scene) if scene.has_labels else None
+    gt = root / "data_2d_semantics" / "train" / sequence / "image_00"
+    for i, n in enumerate(numbers):
+        name = f"{n:010d}"
+        write_png(root / "data_2d_raw" / sequence / "image_00" / "data_rect" / f"{name}.png",
+                  np.asarray(scene.rgb[i], np.uint8))
+        write_bytes(root / "data_3d_raw" / sequence / "velodyne_points" / "data" / f"{name}.bin",
+                    lidar_points(scene.depth[i], K[0], rect_to_velo).tobytes())
+        if kitti_id is not None:
+            sem = kitti_id[np.asarray(scene.semantic[i], np.int64)]
+            ins = np.asarray(scene.instance[i], np.int64)
+            write_png(gt / "semantic" / f"{name}.png", sem.astype(np.uint8))
+            write_png(gt / "instance" / f"{name}.png",
+                      (sem * PANOPTIC_BASE + np.where(ins > 0, ins, 0)).astype(np.uint16))
+    return root
+
+
+def _kitti_ids(scene: Scene) -> np.ndarray:
+    """int [C + 1]: the KITTI-360 semantic id of each of the scene's class ids (0 = unlabeled)."""
+    by_name = {name: k for k, name in KITTI360_LABELS.items()}
+    names = scene.classes.names
+    lacking = [n for n in names if n not in by_name]
+    if lacking:
+        raise ValueError(f"classes {lacking} have no KITTI-360 label of that name")
+    top = int(np.asarray(scene.instance[:]).max(initial=0))
+    if top >= PANOPTIC_BASE:
+        raise ValueError(f"instance id {top} does not fit KITTI-360's semanticId * "
+                         f"{PANOPTIC_BASE} + id")
+    return np.array([0] + [by_name[n] for n in names], np.int64)

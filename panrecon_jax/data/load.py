@@ -47,7 +47,7 @@ def load_scene(config: ml_collections.ConfigDict) -> Scene:
                              "is projected with calibration/perspective.txt, edit that instead")
         from panrecon_jax.data.kitti360 import load_kitti360
 
-        return load_kitti360(path, d.scene, **common)
+        return load_kitti360(path, d.scene, first_frame=int(d.first_frame), **common)
     common["intrinsics"] = intrinsics
     if source == "sevenscenes":
         from panrecon_jax.data.sevenscenes import load_sevenscenes

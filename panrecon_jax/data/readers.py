@@ -398,6 +398,13 @@ def stack_problems(stack, what: str) -> tuple[dict[str, list[Path]], list[str]]:
     notes: list[str] = []
     if not isinstance(stack, LazyFrames):
         return problems, notes
+    own_check = getattr(stack.reader, "file_problem", None)  # frames that are not images
+    if own_check is not None:
+        for path in stack.paths:
+            problem = own_check(path)
+            if problem:
+                problems.setdefault(problem, []).append(path)
+        return problems, notes
     check = getattr(stack.reader, "header_problem", None)
     sizes: dict[tuple[int, int], list[Path]] = {}
     for path in stack.paths:
