@@ -93,9 +93,14 @@ def replicate_global(tree, mesh: Mesh):
         lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)
 
 
+def padded_frames(num_frames: int, mesh: Mesh) -> int:
+    """num_frames rounded up to a multiple of the mesh's devices (equal blocks per device)."""
+    return -(-num_frames // mesh.size) * mesh.size
+
+
 def process_frames(num_frames: int, mesh: Mesh) -> slice:
     """The frames (of num_frames padded to a multiple of the mesh's devices) this process holds."""
-    padded = -(-num_frames // mesh.size) * mesh.size
+    padded = padded_frames(num_frames, mesh)
     index = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0])).addressable_devices_indices_map(
         (padded,))
     starts = sorted(int(s[0].start or 0) for s in index.values())
@@ -114,7 +119,7 @@ def shard_frames(host, mesh: Mesh):
     """
     n = int(host.K.shape[0])
     share = process_frames(n, mesh)
-    padded = -(-n // mesh.size) * mesh.size
+    padded = padded_frames(n, mesh)
     frames = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
 
     def place(name, x):
