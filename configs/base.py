@@ -241,6 +241,11 @@ def get_config() -> ml_collections.ConfigDict:
 
     # ---------------- eval ----------------
     c.eval = e = ml_collections.ConfigDict()
+    # hole tracing skips sky: a grid of this many cells per edge of the tracing cube (a multiple of
+    # geometry.block) marks where the stage-1 SDF may have a surface; rays that pass none are not
+    # traced (geometry/views.py EmptySpace). 0 = trace every hole (ours: off; at 256 on a 20-frame
+    # 160x120 street it left 44% of sky holes untraced but saved less time than its build took)
+    a.sky_cells = 0
     e.protocol = "panoptic_lifting"  # panoptic_lifting | authors
     # how test views are rendered (ours): surface = heads at the sphere-traced surface, the
     # export's own test renders (re-rendered if missing or scaled); volume = composited as trained

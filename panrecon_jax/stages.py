@@ -143,14 +143,21 @@ def _fallback_depth(r, scene, depth: np.ndarray) -> np.ndarray | None:
     holes = _hole_share(depth)
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
-    from panrecon_jax.geometry.views import fill_depth_holes
+    from panrecon_jax.geometry.views import empty_space, fill_depth_holes
     from panrecon_jax.train import loop
 
     params = loop.load_params(r.config, 1, r.path("stage1"))
     r.log(f"  {holes:.1%} of depth pixels are holes: tracing them on the stage-1 field")
+    cells, g = int(r.config.association.sky_cells), r.config.geometry
+    empty = None if not cells else empty_space(params, r.config.field, cells=cells,
+                                               block=int(g.block), margin=float(g.coarse_margin),
+                                               chunk=int(g.chunk))
+    if empty is not None:
+        r.log(f"  sky test: {empty.near.mean():.2%} of {cells}^3 cells near the surface "
+              f"({empty.num_queries} SDF queries); rays passing none are not traced")
     return np.stack([fill_depth_holes(params, r.norm, r.config.field, scene.K[i], scene.c2w[i],
-                                      depth[i]) for i in tqdm(range(scene.num_frames),
-                                                              desc="hole depth", leave=False)])
+                                      depth[i], empty=empty)
+                     for i in tqdm(range(scene.num_frames), desc="hole depth", leave=False)])
 
 
 # ---- stage 2 ----------------------------------------------------------------------------

@@ -144,6 +144,10 @@ def config_problems(config) -> list[str]:
                               ("test_every", d.test_every >= 0, ">= 0 (0 = no test views)")):
         if not ok:
             out.append(f"config.data.{key}={_value(config, 'data.' + key)!r}: expected {expected}")
+    cells, block = config.association.sky_cells, config.geometry.block
+    if cells and (cells < 0 or block < 2 or block % 2 or cells % block):
+        out.append(f"config.association.sky_cells={cells!r}: expected 0 (off) or a positive "
+                   f"multiple of config.geometry.block={block!r} (even)")
     if d.first_frame and d.source != "kitti360":
         out.append(f"config.data.first_frame={d.first_frame!r} selects a kitti360 segment; "
                    f"config.data.source={d.source!r} has no segments (set it to 0)")

@@ -9,17 +9,21 @@ class is stuff (or unknown) get instance 0, so panoptic = semantic * 1000 + inst
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from panrecon_jax.data import camera
 from panrecon_jax.data.scene import SceneNorm
 from panrecon_jax.field import model
 from panrecon_jax.field.model import FieldSpec
 from panrecon_jax.field.rays import box_exit
+from panrecon_jax.geometry.grid import GridSpec, evaluate_grid
 from panrecon_jax.geometry.surface import (SurfaceHits, default_min_step, march, march_init,
                                            refine)
 
@@ -146,12 +150,15 @@ def _in_chunks(fn, idx: np.ndarray, chunk: int, *rows):
 
 def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndarray,
                near: float, far: np.ndarray, *, n_steps: int = 96, round_steps: int = 12,
-               chunk: int = 8192, tol: float = 1e-5) -> SurfaceHits:
+               chunk: int = 8192, tol: float = 1e-5,
+               stop: np.ndarray | None = None) -> SurfaceHits:
     """First surface of the field along rays (normalised origins, dirs float [R, 3], far [R]).
 
     The same march as geometry.surface.trace_surface with n_steps, but run in rounds of
     round_steps on the rays still marching only (host-side compaction): converged rays stop
-    costing SDF queries, which is most of them after a few rounds. Returns host arrays.
+    costing SDF queries, which is most of them after a few rounds. stop float [R] <= far:
+    the march ends there (no surface beyond, e.g. near_surface_end), its steps still those
+    of [near, far], so it finds what the full march finds before stop. Host arrays.
     """
     init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
     origins = np.asarray(origins, np.float32)
@@ -159,6 +166,9 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     far = np.asarray(far, np.float32)
     near_a = np.full(len(origins), near, np.float32)
     min_step = np.asarray(default_min_step(near_a, far, n_steps), np.float32)
+    miss_t = far
+    if stop is not None:
+        far = np.minimum(np.asarray(stop, np.float32), far)  # the march's end from here on
     everything = np.arange(len(origins))
     if not len(origins):
         z = np.zeros(0, np.float32)
@@ -172,7 +182,7 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
         sub = _in_chunks(lambda o, d, st, f, m: step(params, o, d, st, f, m), active, chunk,
                          origins, dirs, state, far, min_step)
         state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
-    t = far.copy()
+    t = miss_t.copy()
     found = np.flatnonzero(state.found)
     if len(found):  # bisect the bracketed rays only; the rest miss at far
         t[found] = _in_chunks(lambda o, d, st, f: fin(params, o, d, st, f).t, found, chunk,
@@ -192,13 +202,145 @@ def _sky_fn(spec: FieldSpec):
     return jax.jit(lambda params, d: model.sky_color(params, d, spec))
 
 
+@dataclasses.dataclass(frozen=True)
+class EmptySpace:
+    """Cells of the tracing cube [-1, 1]^3 (normalised) near which the field may have its
+    surface; rays find surfaces only while they pass such cells (sky rays pass none).
+
+    The SDF is evaluated coarse to fine as for meshing (geometry.grid.evaluate_grid: block
+    centres, then every point of the blocks within `margin` half-diagonals); a cell may hold
+    the surface when it is refined and its nearest-to-zero corner's |sdf| is within margin
+    half-diagonals (so is every zero's nearest corner if the SDF's slope is at most margin),
+    or its corners change sign. That set is dilated by one cell ("near"), so samples half a
+    cell apart find every such cell a ray passes; `clear` is each cell's chessboard distance
+    (in cells) to the nearest near cell, so a march may jump through empty space.
+    """
+
+    clear: np.ndarray  # int16 [n, n, n], cell (i, j, k) spans -1 + cell * [i, i + 1] etc.
+    cell: float  # cell edge, normalised units
+    margin: float  # the largest SDF slope assumed (|grad sdf| <= margin)
+    num_queries: int  # SDF points evaluated to build it
+
+    @property
+    def near(self) -> np.ndarray:
+        """bool [n, n, n]: the cells near the surface (dilated by one)."""
+        return self.clear == 0
+
+
+def empty_space(params: dict, field_cfg, *, cells: int, block: int, margin: float,
+                chunk: int = 65536) -> EmptySpace:
+    """The EmptySpace of a field on cells^3 cells of [-1, 1]^3 (cells a multiple of block)."""
+    if cells < 1 or block < 2 or block % 2 or cells % block:
+        raise ValueError(f"config.association.sky_cells={cells} must be a positive multiple "
+                         f"of config.geometry.block={block} (even)")
+    spec = FieldSpec.from_config(field_cfg)
+    cell = 2.0 / cells
+    grid = evaluate_grid(_grid_sdf(spec), GridSpec(origin=np.full(3, -1.0), voxel=cell,
+                                                   shape=(cells + 1,) * 3, block=block),
+                         chunk=chunk, margin=margin, params=params)
+    maybe = _maybe_surface(grid.values, grid.cells[:-1, :-1, :-1],
+                           margin * math.sqrt(3.0) / 2 * cell)
+    near = ndimage.binary_dilation(maybe, np.ones((3, 3, 3), bool))  # by one cell
+    # chessboard distance (cells) to the nearest near cell: a march jumps through empty space
+    clear = (ndimage.distance_transform_cdt(~near, metric="chessboard") if near.any()
+             else np.full(near.shape, cells))
+    return EmptySpace(clear=np.minimum(clear, np.iinfo(np.int16).max).astype(np.int16),
+                      cell=cell, margin=float(margin), num_queries=int(grid.num_queries))
+
+
+def _maybe_surface(values: np.ndarray, refined: np.ndarray, bound: float) -> np.ndarray:
+    """bool [n, n, n]: refined cells whose corner values [n+1]^3 allow a zero (see EmptySpace)."""
+    n = refined.shape[0]
+    corner = [values[i:i + n, j:j + n, k:k + n] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    lo, hi, closest = corner[0].copy(), corner[0].copy(), np.abs(corner[0])
+    for c in corner[1:]:  # pairwise, in place: no [8, n, n, n] stack
+        np.minimum(lo, c, out=lo)
+        np.maximum(hi, c, out=hi)
+        np.minimum(closest, np.abs(c), out=closest)
+    return refined & ((closest <= bound) | ((lo <= 0) & (hi >= 0)) | ~np.isfinite(closest))
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_sdf(spec: FieldSpec):
+    return lambda params, x: model.sdf(params, x, spec)
+
+
+@functools.lru_cache(maxsize=8)
+def _point_sdf(spec: FieldSpec):
+    return jax.jit(_grid_sdf(spec))
+
+
+@functools.lru_cache(maxsize=8)
+def _near_end_fn(n_iter: int):
+    """Jitted float32 [R]: where each ray leaves the last near cell on [near, far] (near: none).
+
+    Marches back from far. From a cell `c` cells (chessboard) from the nearest near cell, no
+    point within c - 1 cells lies in a near cell, so the march jumps that far (at least half
+    a cell, the sampling that the one-cell dilation covers) until it lands in a near cell or
+    passes near. Rays not settled after n_iter jumps keep their t (an end past the truth).
+    """
+    def run(clear, cell, o, d, near, far):
+        n = clear.shape[0]
+        per_t = jnp.linalg.norm(d, axis=-1) / cell  # cells per unit t
+
+        def body(_, carry):
+            t, done = carry
+            x = o + t[:, None] * d
+            ijk = jnp.clip(jnp.floor((x + 1.0) / cell).astype(jnp.int32), 0, n - 1)
+            c = clear[ijk[:, 0], ijk[:, 1], ijk[:, 2]].astype(jnp.float32)
+            done = done | (c == 0) | (t <= near)
+            jump = jnp.maximum(c - 1.0, 0.5) / per_t
+            return jnp.where(done, t, jnp.maximum(t - jump, near)), done
+
+        t, done = jax.lax.fori_loop(0, n_iter, body, (far, jnp.zeros(far.shape, bool)))
+        at_near = done & (t <= near)
+        return jnp.where(at_near, near, jnp.minimum(t + 0.5 / per_t, far))
+
+    return jax.jit(run)
+
+
+def near_surface_end(empty: EmptySpace, origins: np.ndarray, dirs: np.ndarray, near: float,
+                     far: np.ndarray, *, chunk: int = 8192, n_iter: int = 64) -> np.ndarray:
+    """float32 [R]: the ray parameter after which rays (normalised origins, dirs [R, 3], on
+    [near, far [R]]) pass no cell near the surface; near for rays that pass none.
+    Table look-ups only (n_iter jumps of a march back from far), no SDF query."""
+    if not len(origins):
+        return np.zeros(0, np.float32)
+    fn = _near_end_fn(int(n_iter))
+    clear = jnp.asarray(empty.clear)
+    cell = jnp.float32(empty.cell)
+    near_a = np.full(len(origins), near, np.float32)
+    return _in_chunks(lambda o, d, n, f: fn(clear, cell, o, d, n, f), np.arange(len(origins)),
+                      chunk, np.asarray(origins, np.float32), np.asarray(dirs, np.float32),
+                      near_a, np.asarray(far, np.float32))
+
+
+def _sky_free_stop(params: dict, spec: FieldSpec, empty: EmptySpace, origin: np.ndarray,
+                   dirs: np.ndarray, near: float, far: np.ndarray, *,
+                   chunk: int) -> np.ndarray:
+    """float32 [R]: where the march of rays from one origin [3] may end (near = sky, untraced).
+
+    Past near_surface_end no cell near the surface is left. Before it, the ball of radius
+    |sdf(origin)| / margin around the camera holds no surface either (one SDF query): rays
+    whose near-surface stretch lies inside that ball (sky seen from beside the road) are sky.
+    """
+    stop = near_surface_end(empty, np.broadcast_to(origin, dirs.shape), dirs, near, far,
+                            chunk=chunk)
+    s_cam = np.asarray(_point_sdf(spec)(params, jnp.asarray(origin, jnp.float32)[None]))[0]
+    free = abs(float(s_cam)) / empty.margin  # normalised units
+    inside = stop * np.linalg.norm(dirs, axis=-1) < free
+    return np.where(inside, np.float32(near), stop).astype(np.float32)
+
+
 def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
                  uv: np.ndarray, *, near_m: float = 0.05, n_steps: int = 96,
-                 chunk: int = 8192) -> tuple[SurfaceHits, np.ndarray]:
+                 chunk: int = 8192,
+                 empty: EmptySpace | None = None) -> tuple[SurfaceHits, np.ndarray]:
     """Sphere-traced hits of pixels uv float [P, 2] of one camera, and their world rays [P, 3].
 
     hits.t is the z-depth in metres of each hit (rays are K^-1 [u, v, 1], so t is z); rays
-    that leave the scene box first miss.
+    that leave the scene box first miss. With `empty`, rays that pass no cell near the
+    surface miss at far without being traced (sky costs table look-ups only).
     """
     spec = FieldSpec.from_config(field_cfg)
     d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
@@ -206,23 +348,33 @@ def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: n
     dirs = d_world / norm.scale
     far = np.asarray(box_exit(jnp.asarray(origin, jnp.float32)[None],
                               jnp.asarray(dirs, jnp.float32)))
-    hits = trace_rays(params, spec, np.broadcast_to(origin, (len(uv), 3)), dirs, near_m, far,
-                      n_steps=n_steps, chunk=chunk, tol=1e-4)  # 1e-4 x scale: < 1 mm indoors
-    return hits, d_world
+    origins = np.broadcast_to(origin, (len(uv), 3))
+    stop = None if empty is None else _sky_free_stop(params, spec, empty, origin, dirs,
+                                                     near_m, far, chunk=chunk)
+    traced = np.arange(len(uv)) if stop is None else np.flatnonzero(stop > near_m)
+    sub = trace_rays(params, spec, origins[traced], dirs[traced], near_m, far[traced],
+                     n_steps=n_steps, chunk=chunk, tol=1e-4,  # 1e-4 x scale: < 1 mm indoors
+                     stop=None if stop is None else stop[traced])
+    t, hit = far.astype(np.float32), np.zeros(len(uv), bool)
+    points = (origins + far[:, None] * dirs).astype(np.float32)
+    t[traced], hit[traced], points[traced] = sub.t, sub.hit, sub.points
+    return SurfaceHits(t=t, hit=hit, points=points), d_world
 
 
 def fill_depth_holes(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
-                     depth: np.ndarray) -> np.ndarray:
+                     depth: np.ndarray, *, empty: EmptySpace | None = None) -> np.ndarray:
     """float32 [H, W] z-depth m: `depth` with its holes (<= 0) sphere-traced from the field.
 
-    Only the hole pixels are traced; those whose ray hits nothing (sky) stay 0.
+    Only the hole pixels are traced; those whose ray hits nothing (sky) stay 0. With `empty`
+    (empty_space of the same params), holes whose ray passes no cell near the surface are
+    sky at once, untraced.
     """
     depth = np.asarray(depth, np.float32)
     holes = np.flatnonzero(~(depth > 0).reshape(-1))
     out = depth.reshape(-1).copy()
     if holes.size:
         uv = camera.pixel_grid(*depth.shape).reshape(-1, 2)[holes]
-        hits, _ = trace_pixels(params, norm, field_cfg, K, c2w, uv)
+        hits, _ = trace_pixels(params, norm, field_cfg, K, c2w, uv, empty=empty)
         out[holes] = np.where(hits.hit, hits.t, 0.0)
     return out.reshape(depth.shape)
 
