@@ -75,9 +75,10 @@ def _check_inputs(vertices, K, c2w, depth, labels, rendered_depth):
 
 
 def _finish(unit_instance, mask_instance, mask_frame, mask_local, mask_class, mask_score,
-            weight, labels, thing, class_vote=True):
+            weight, labels, thing, class_vote, class_vote_min_share):
     """Keep the ids some mask took, renumber them 1..N by decreasing size (`weight` [units]
-    sums per id, ties by old id), vote their classes and rewrite the frames."""
+    sums per id, ties by old id), vote their classes and rewrite the frames (only the
+    instances whose vote is decisive: matching.decisive_votes)."""
     unit_instance = np.asarray(unit_instance, np.int64)
     n_old = int(max(unit_instance.max(initial=0), mask_instance.max(initial=0))) + 1
     size = np.bincount(unit_instance, weights=weight, minlength=n_old)
@@ -89,10 +90,13 @@ def _finish(unit_instance, mask_instance, mask_frame, mask_local, mask_class, ma
     old_to_new = np.zeros(n_old, np.int64)
     old_to_new[old] = np.arange(1, old.size + 1)
     inst, mask_new = old_to_new[unit_instance], old_to_new[mask_instance]
-    cls = matching.instance_classes(mask_new, mask_class, mask_score, num_instances=old.size,
-                                    num_classes=thing.shape[0])
+    votes = matching.class_votes(mask_new, mask_class, mask_score, num_instances=old.size,
+                                 num_classes=thing.shape[0])
+    cls = matching.instance_classes(votes)
+    decisive = matching.decisive_votes(votes, min_share=class_vote_min_share)
     associated, ignore = matching.relabel_frames(labels, mask_frame, mask_local, mask_new,
-                                                 mask_score, cls, class_vote=class_vote)
+                                                 mask_score, cls, class_vote=class_vote,
+                                                 decisive=decisive)
     return inst, cls, associated, ignore
 
 
@@ -128,6 +132,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     t0 = time.perf_counter()
 
     class_vote = bool(config_assoc.class_vote)
+    vote_share = float(config_assoc.class_vote_min_share)
     if method in PER_FRAME_METHODS:
         associated, ignore, top = linear_assignment.per_frame_labels(labels, thing)
         stats.update(per_frame_masks=int(top), time_total_s=time.perf_counter() - t0)
@@ -154,7 +159,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
             min_member_ratio=float(config_assoc.min_member_ratio),
             num_classes=thing.shape[0], stride=stride, rendered_depth=rendered_depth)
         inst, cls, associated, ignore = _finish(vinst, mi, mf, ml, mc, ms, None, labels, thing,
-                                                class_vote)
+                                                class_vote, vote_share)
         vclass = np.where(inst > 0, cls[inst], matching.stuff_class(sem_counts, thing))
         stats.update(masks=int(mf.size), tracks=int(mi.max(initial=0)),
                      instances=int(cls.shape[0] - 1), time_total_s=time.perf_counter() - t0)
@@ -200,7 +205,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
                                         min_share=float(config_assoc.vote_min_share))
     node_new, cls, associated, ignore = _finish(
         node_inst, mask_inst, obs.mask_frame, obs.mask_local, obs.mask_class,
-        obs.mask_score, seg_size.astype(np.float64), labels, thing, class_vote)
+        obs.mask_score, seg_size.astype(np.float64), labels, thing, class_vote, vote_share)
     node_class = np.where(node_new > 0, cls[node_new],
                           matching.stuff_class(obs.node_semantic, thing))
     stats["time_graph_match_s"] = time.perf_counter() - t1

@@ -100,31 +100,55 @@ def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float
     return out
 
 
-def instance_classes(mask_instance: np.ndarray, mask_class: np.ndarray, mask_score: np.ndarray,
-                     *, num_instances: int, num_classes: int) -> np.ndarray:
-    """Class int64 [N + 1] of each instance: score-weighted vote of its masks (0: no masks).
+def class_votes(mask_instance: np.ndarray, mask_class: np.ndarray, mask_score: np.ndarray,
+                *, num_instances: int, num_classes: int) -> np.ndarray:
+    """Score-weighted class votes float64 [N + 1, C + 1] of each instance's matched masks.
 
     mask_instance, mask_class: int [Q]; mask_score: float [Q]; num_classes counts void (C + 1).
     """
     n1, c1 = int(num_instances) + 1, int(num_classes)
     sel = mask_instance > 0
     w = np.maximum(np.asarray(mask_score, np.float64)[sel], 1e-3)  # a zero score still counts
-    votes = np.bincount(mask_instance[sel] * c1 + mask_class[sel], weights=w,
-                        minlength=n1 * c1).reshape(n1, c1)
+    return np.bincount(mask_instance[sel] * c1 + mask_class[sel], weights=w,
+                       minlength=n1 * c1).reshape(n1, c1)
+
+
+def instance_classes(votes: np.ndarray) -> np.ndarray:
+    """Class int64 [N + 1] of each instance: the winner of its votes [N + 1, C + 1] (0: none)."""
     cls = np.argmax(votes, axis=1)
     cls[votes.max(axis=1) <= 0] = 0
     cls[0] = 0
     return cls.astype(np.int64)
 
 
+def decisive_votes(votes: np.ndarray, *, min_share: float) -> np.ndarray:
+    """bool [N + 1]: instances whose winning class holds >= min_share of their votes.
+
+    Only these rewrite their masks' classes (relabel_frames): where an instance's masks
+    disagree, e.g. it merged a chair and a table, or perception calls one object two classes
+    in turn, the vote is as likely to spread an error as to fix one, so each mask keeps its
+    own class. min_share 0 = every instance (the paper).
+    """
+    if not 0.0 <= min_share <= 1.0:
+        raise ValueError(f"config.association.class_vote_min_share must be in [0, 1], "
+                         f"got {min_share}")
+    total = votes.sum(axis=1)
+    decisive = votes.max(axis=1) >= min_share * total
+    decisive[0] = False
+    return decisive & (total > 0)
+
+
 def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
                    mask_local: np.ndarray, mask_instance: np.ndarray, mask_score: np.ndarray,
-                   instance_class: np.ndarray, *, class_vote: bool = True
+                   instance_class: np.ndarray, *, class_vote: bool = True,
+                   decisive: np.ndarray | None = None
                    ) -> tuple[Sequence[FrameLabels], Sequence[np.ndarray]]:
     """Frames with global instance ids and corrected semantics, and their ignore masks.
 
     Matched masks take their 3D instance's id and class (class_vote=False: they keep
-    perception's class, the paper's no-correction ablation); unmatched thing masks keep their
+    perception's class, the paper's no-correction ablation; decisive: bool [N + 1], only
+    these instances rewrite the class, the others' masks keep their own, None = all: see
+    decisive_votes); unmatched thing masks keep their
     semantic label but lose the instance (id 0) and are flagged in the ignore mask bool [H, W]
     (True: no instance loss there). instance_class: int [N + 1] of the global ids.
     Both are lazy (streaming.LazySequence): a frame is rewritten when it is read, so a long
@@ -133,6 +157,9 @@ def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
     order = np.argsort(mask_frame, kind="stable")
     bounds = np.searchsorted(mask_frame[order], np.arange(len(labels) + 1))
     cls32 = instance_class.astype(np.int32)
+    rewrite = np.ones(instance_class.shape[0], bool) if decisive is None else np.asarray(
+        decisive, bool)
+    rewrite = rewrite & class_vote
 
     def frame(f: int) -> tuple[FrameLabels, np.ndarray]:
         lab = labels[f]
@@ -146,7 +173,7 @@ def relabel_frames(labels: Sequence[FrameLabels], mask_frame: np.ndarray,
         hit = mask_instance[qs] > 0
         score[mask_instance[qs][hit]] = mask_score[qs][hit]
         inst = lut[lab.instance]
-        sem = np.where((inst > 0) & class_vote, instance_class[inst], lab.semantic)
+        sem = np.where((inst > 0) & rewrite[inst], instance_class[inst], lab.semantic)
         return (FrameLabels(semantic=sem.astype(np.uint16), instance=inst.astype(np.uint16),
                             instance_class=cls32, instance_score=score),
                 thing[lab.instance] & (inst == 0))
