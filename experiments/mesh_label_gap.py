@@ -16,6 +16,19 @@ predicted vertex) into:
 plus the same score weighted by GT vertex area (the GT mesh's vertex density varies by
 class). "if fixed" gives one group's GT vertices their GT labels: an oracle bound of what
 removing that cause could gain, so the causes can be compared.
+
+Measured (honest room, seeds 0-2; export and eval re-run on copies of the workdirs): the
+field's mesh, looked up at the test pixels, scores like the renders (mIoU 31.7 / 39.5 / 38.7
+against 31.4 / 39.0 / 38.5), so the per-vertex gap is in what the mesh metric scores beyond
+the views: surfaces few training views saw (seed 0: 14.7 mIoU on GT vertices seen by 0-2
+views, 34.4 on those seen by > 15), finely tessellated thin parts (a chair vertex stands for
+3.7 cm^2, a wall vertex for 24.7; area-weighted 26.6 against 22.6). How the field is
+queried does not matter (rays composited as in training 22.6, 1 cm inside the surface 23.1,
+the vertex 22.6), nor do fragments (no GT vertex takes a small piece's label) or geometry
+misses much (GT vertices > 5 cm from the mesh fixed: 28.4). The association's 3D labels of
+the same vertices score 72.2 / 78.7 / 73.2 (a vote of the field's own training labels:
+60.3 / 68.9 / 60.9): the field does not reproduce its supervision on the mesh, hence
+config.export.vertex_labels = "association".
 """
 
 import json
