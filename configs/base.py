@@ -154,7 +154,7 @@ def get_config() -> ml_collections.ConfigDict:
     f.instance_layers = 1
     f.feature_dim = 64  # distilled DINO feature (PCA dimension)
     f.feature_propagation = True  # distil DINO features into v (False: no feature loss, the class loss trains v end to end; the paper's ablation)
-    f.semantic_feature_grad = 0.0  # class-loss gradient share into v (paper: co-supervised = 1; 0 propagates, experiments/label_propagation.py) (ours)
+    f.semantic_feature_grad = 1.0  # class-loss gradient share into v: 1 = the paper's co-supervision (0 = detached v: honest room s0 mIoU 31 vs 82, docs/benchmark.md)
     f.max_instances = 64  # instance slots incl. slot 0 = none
     f.init_s0 = 0.4  # xi = exp(10 s0)
     f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours
@@ -239,14 +239,14 @@ def get_config() -> ml_collections.ConfigDict:
     a.vote_min_share = 0.2  # the voted id must cover this share of a superface's labelled pixels (ours)
     a.pixel_stride = 1  # association reads every k-th pixel (ours; 1 is fast enough at 640x480)
     a.render_fallback_min_holes = 0.01  # render stage-1 depth where the sensor has holes, if more than this share (ours)
-
-    # ---------------- eval ----------------
-    c.eval = e = ml_collections.ConfigDict()
     # hole tracing skips sky: a grid of this many cells per edge of the tracing cube (a multiple of
     # geometry.block) marks where the stage-1 SDF may have a surface; rays that pass none are not
     # traced (geometry/views.py EmptySpace). 0 = trace every hole (ours: off; at 256 on a 20-frame
     # 160x120 street it left 44% of sky holes untraced but saved less time than its build took)
     a.sky_cells = 0
+
+    # ---------------- eval ----------------
+    c.eval = e = ml_collections.ConfigDict()
     e.protocol = "panoptic_lifting"  # panoptic_lifting | authors
     # how test views are rendered (ours): surface = heads at the sphere-traced surface, the
     # export's own test renders (re-rendered if missing or scaled); volume = composited as trained

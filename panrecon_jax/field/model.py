@@ -23,10 +23,11 @@ DINOv2 features "to the intermediate layers of the semantic branch" and "the cla
 MLP, and the input is the feature co-supervised by DINOv2 and semantic labels". Points
 unknown in every frame still get v from the feature loss, and the classifier, trained where
 labels exist, maps it to a class. How much of the class gradient reaches v is
-field.semantic_feature_grad: 1 is the paper's co-supervision; the default 0 trains the
-classifier on detached v, because co-supervision lets the class loss write a label code
-into v where labels exist, which never-labelled points lack (on the synthetic room with
-chairs hidden in half the room: experiments/label_propagation.py).
+field.semantic_feature_grad: 1 (the default) is the paper's co-supervision; 0 trains the
+classifier on detached v. Detaching propagated labels best with the oracle features that
+encode the GT class (experiments/label_propagation.py), but with features computed from
+pixels alone, v carries too little class information: room seed 0 of the honest benchmark
+scored 2D mIoU 31.4 detached against 82.2 co-supervised (docs/benchmark.md).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ class FieldSpec:
     init_s0: float
     sphere_init_radius: float
     sphere_inside_out: bool
-    semantic_feature_grad: float = 0.0
+    semantic_feature_grad: float = 1.0
     background: str = "none"  # none | sky: rays that hit nothing take a learned colour of their direction
     label_samples: int = 0  # label heads at the top-k weighted samples of a ray (0 = all)
 
