@@ -4,12 +4,16 @@ Run:  python experiments/association_quality.py --config configs/synthetic_room.
       python experiments/association_quality.py --config configs/synthetic_street.py --json
       python experiments/association_quality.py --mesh stage1 --workdir runs/synthetic_room
 
-Measures, on all frames of the scene: 3D mCov / mWCov of the per-vertex instances against
+Measures, on the training frames of the scene (config.data.test_every holds out the rest, as the
+pipeline's stage 1 and association do): 3D mCov / mWCov of the per-vertex instances against
 the labels of the GT vertices some frame saw (labels moved to them by nearest vertex:
-evaluation.labels3d, as the eval stage scores meshes); scene-level PQ^s of the associated 2D instance maps with the corrected
-semantics against GT (config.eval.protocol); semantic mIoU of the 2D labels before and after
-correction. --json prints {"graph": {mcov, mwcov, pq_s}, "tracking": {...}, "miou_before",
-"miou_after"} (mCov as fractions, the rest in percent).
+evaluation.labels3d, as the eval stage scores meshes); scene-level PQ^s of the associated 2D
+instance maps with the corrected semantics against GT (config.eval.protocol); semantic mIoU
+of the 2D labels before and after the class-vote correction, pooled over the frames
+(miou_before / miou_after) and per frame as perception.quality.frame_quality averages it
+(raw_frame_miou / frame_miou_after). --json prints {"graph": {mcov, mwcov, pq_s},
+"tracking": {...}, "miou_before", "miou_after", "raw_frame_miou", "frame_miou_after"} (mCov
+as fractions, the rest in percent); --methods graph skips the tracker.
 Meshes: `gt` is the part of the GT mesh some frame sees, with `--noise_mm` of vertex noise (a
 stand-in for a reconstruction: observed surfaces only, rough normals);
 `stage1` is the stage-1 mesh of a pipeline workdir (run with pipeline.stop_after=stage1
@@ -35,7 +39,7 @@ from panrecon_jax.data.synthetic import make_synthetic_scene  # noqa: E402
 from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids  # noqa: E402
 from panrecon_jax.evaluation.panoptic import panoptic_quality  # noqa: E402
 from panrecon_jax.evaluation.semantic import semantic_metrics  # noqa: E402
-from panrecon_jax.perception.quality import simulated_quality  # noqa: E402
+from panrecon_jax.perception.quality import frame_quality, simulated_quality  # noqa: E402
 
 
 def stand_in_mesh(scene, noise_mm: float, seed: int, tol: float = 0.05):
@@ -76,10 +80,12 @@ def stage1_mesh(config, workdir: str):
 
 
 def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
-             noise_mm: float = 2.0, overrides: dict | None = None) -> dict:
+             noise_mm: float = 2.0, overrides: dict | None = None,
+             methods: tuple[str, ...] = ("graph", "tracking")) -> dict:
     """Graph and tracking association of one scene, scored (see module docstring)."""
     config = load_config(config_path, overrides)
     scene = make_synthetic_scene(config)
+    scene = scene.select(scene.split(int(config.data.test_every))[0])
     registry = class_registry(config)
     thing = registry.thing_mask()
     c = registry.num_classes
@@ -105,7 +111,7 @@ def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
            "protocol": protocol, "raw_frame_miou": 100 * raw_quality["miou"],
            "perception_s": round(time.perf_counter() - t0, 1),
            "miou_before": 100 * semantic_metrics(raw_sem, gt_sem, c)["miou"]}
-    for method in ("graph", "tracking"):
+    for method in methods:
         cfg = config.association.copy_and_resolve_references()
         cfg.method = method
         t0 = time.perf_counter()
@@ -118,9 +124,13 @@ def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
         pq = panoptic_quality(sem, inst, gt_sem, gt_inst, thing_mask=thing, protocol=protocol)
         out[method] = {"mcov": m3["mesh_mcov"], "mwcov": 100 * m3["mesh_mwcov"],
                        "pq_s": 100 * pq["pq"], "miou_corrected": 100 * semantic_metrics(
-                           sem, gt_sem, c)["miou"], "instances": res.num_instances,
+                           sem, gt_sem, c)["miou"],
+                       "frame_miou_corrected": 100 * frame_quality(
+                           res.associated, gt_sem, gt_inst, registry)["miou"],
+                       "instances": res.num_instances,
                        "seconds": round(seconds, 2)}
     out["miou_after"] = out["graph"]["miou_corrected"]
+    out["frame_miou_after"] = out["graph"]["frame_miou_corrected"]
     return out
 
 
@@ -130,12 +140,16 @@ def table(r: dict) -> str:
             "method     mCov   mWCov%  PQ^s%  mIoU%  instances  seconds",
             f"raw 2D        -       -      -  {r['miou_before']:5.1f}          -        -"]
     for m in ("graph", "tracking"):
+        if m not in r:
+            continue
         x = r[m]
         rows.append(f"{m:<9} {x['mcov']:.3f}  {x['mwcov']:6.1f} {x['pq_s']:6.1f} "
                     f"{x['miou_corrected']:6.1f} {x['instances']:10d} {x['seconds']:8.1f}")
     rows.append(f"correction: mIoU {r['miou_before']:.1f} -> {r['miou_after']:.1f} "
-                f"({r['miou_after'] - r['miou_before']:+.1f}); graph mCov - tracking mCov = "
-                f"{r['graph']['mcov'] - r['tracking']['mcov']:+.3f}")
+                f"({r['miou_after'] - r['miou_before']:+.1f}), per-frame mIoU "
+                f"{r['raw_frame_miou']:.1f} -> {r['frame_miou_after']:.1f}"
+                + (f"; graph mCov - tracking mCov = {r['graph']['mcov'] - r['tracking']['mcov']:+.3f}"
+                   if "tracking" in r else ""))
     return "\n".join(rows)
 
 
@@ -147,8 +161,13 @@ def main():
     p.add_argument("--noise_mm", type=float, default=2.0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. association.fh_k=0.05 (value parsed as JSON)")
+    p.add_argument("--methods", default="graph,tracking",
+                   help="comma-separated association methods to score (graph first)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
+    methods = tuple(m for m in a.methods.split(",") if m)
+    if not methods or methods[0] != "graph" or not set(methods) <= {"graph", "tracking"}:
+        raise SystemExit(f"--methods must be graph[,tracking], got {a.methods!r}")
     overrides = {}
     for item in a.set:
         key, _, value = item.partition("=")
@@ -157,11 +176,11 @@ def main():
         except json.JSONDecodeError:
             overrides[key] = value
     r = evaluate(a.config, mesh_kind=a.mesh, workdir=a.workdir, noise_mm=a.noise_mm,
-                 overrides=overrides)
+                 overrides=overrides, methods=methods)
     if a.json:
-        print(json.dumps({"graph": {k: r["graph"][k] for k in ("mcov", "mwcov", "pq_s")},
-                          "tracking": {k: r["tracking"][k] for k in ("mcov", "mwcov", "pq_s")},
-                          "miou_before": r["miou_before"], "miou_after": r["miou_after"]}))
+        print(json.dumps({**{m: {k: r[m][k] for k in ("mcov", "mwcov", "pq_s")} for m in methods},
+                          **{k: r[k] for k in ("miou_before", "miou_after", "raw_frame_miou",
+                                               "frame_miou_after")}}))
     else:
         print(table(r))
 
