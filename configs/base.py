@@ -219,9 +219,10 @@ def get_config() -> ml_collections.ConfigDict:
     a.method = "graph"  # graph | tracking | linear_assignment (Panoptic Lifting) | contrastive (Contrastive Lift) | gt_boxes (REFERENCE: reads GT boxes)
     a.class_vote = True  # class-vote correction of the 2D semantic labels (False: perception's own classes; the paper's ablation)
     # the vote rewrites an instance's masks only if its class holds this share of the score-weighted
-    # votes, else each mask keeps its own (0 = always: the paper). Ours: 0.9 is the one share that
-    # lowered per-frame mIoU at no persistence (0-1) on the room seeds 0-2 (a look-alike called
-    # the wrong class in most views wins 0.67-0.89 of its votes; experiments/association_quality.py)
+    # votes, else each mask keeps its own (0 = always: the paper). Ours: 0.9, the smallest share
+    # tried (0, 0.5-0.95) that lowered per-frame mIoU at no persistence (0-1) on room seeds 0-2 (a
+    # look-alike called the wrong class in most views wins 0.67-0.89 of its votes; 0.95 keeps less
+    # of the gain at persistence 0-0.5; experiments/association_quality.py)
     a.class_vote_min_share = 0.9
     a.gt_box_min_share = 0.5  # gt_boxes reference: a mask joins the GT box holding at least this share of its depth points (ours)
     a.contrastive_temperature = 0.1  # contrastive: temperature of the supervised-contrastive loss on unit embeddings (ours)
