@@ -111,7 +111,7 @@ def run_association(r) -> None:
     mesh = load_mesh_ply(r.path("stage1", "mesh.ply"))
     labels, _ = load_perception(r.dir, scene.names, lazy=True)
     depth = scene.depth  # read a frame at a time where the loader is lazy (LazyFrames)
-    rendered = _fallback_depth(r, scene, depth)
+    rendered = _fallback_depth(r, scene, depth, mesh)
     result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes, r.config.association,
                        rendered_depth=rendered, gt_boxes_of=_gt_boxes(r))
     save_association(result, r.dir)
@@ -138,11 +138,23 @@ def _gt_boxes(r) -> np.ndarray | None:
                           r.classes.thing_mask()[sem])[1]
 
 
-def _fallback_depth(r, scene, depth: np.ndarray) -> np.ndarray | None:
-    """The depth with its holes sphere-traced from the stage-1 field (None if it has none)."""
+def _fallback_depth(r, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
+    """The depth of the holes: sphere-traced on the stage-1 field, or the stage-1 mesh's
+    vertex z-buffer (config.association.hole_depth); None if the depth has no holes."""
     holes = _hole_share(depth)
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
+    if str(r.config.association.hole_depth) == "mesh":
+        from panrecon_jax.association import superfaces, visibility
+
+        r.log(f"  {holes:.1%} of depth pixels are holes: the stage-1 mesh's vertex z-buffer")
+        v = np.asarray(mesh.vertices, np.float64)
+        spacing = visibility.vertex_spacing(v, superfaces.mesh_edges(np.asarray(mesh.faces),
+                                                                     len(v)))
+        cols = visibility.columns(v)
+        return np.stack([visibility.mesh_depth(cols, spacing, scene.K[i], scene.c2w[i],
+                                               (scene.height, scene.width))
+                         for i in range(scene.num_frames)])
     from panrecon_jax.geometry.views import empty_space, fill_depth_holes
     from panrecon_jax.train import loop
 

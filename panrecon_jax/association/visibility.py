@@ -58,11 +58,22 @@ def seen_vertices(vertices: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth: n
     vertices: float64 [V, 3] world m (or a `columns` tuple); depth: float32 [H, W] m
     (0 = none, holes pre-filled).
     """
+    h, w = depth.shape
+    idx, u, v, z = _project(vertices, K, c2w)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx, z, pix = idx[inside], z[inside], v[inside] * w + u[inside]
+    d = np.asarray(depth, np.float64).reshape(-1)[pix]
+    seen = (d > 0) & (np.abs(z - d) <= tol)
+    return idx[seen], pix[seen], z[seen]
+
+
+def _project(vertices, K: np.ndarray, c2w: np.ndarray):
+    """(ids int64 [n], u int64 [n], v int64 [n] nearest pixel, z float64 [n] m) of the
+    vertices in front of the camera (`seen_vertices`' arguments)."""
     x, y, zw = vertices if isinstance(vertices, tuple) else columns(vertices)
     c2w = np.asarray(c2w, np.float64)
     K = np.asarray(K, np.float64)
     R, t = c2w[:3, :3], c2w[:3, 3]
-    h, w = depth.shape
     z = x * R[0, 2] + y * R[1, 2] + zw * R[2, 2] - float(t @ R[:, 2])
     idx = np.flatnonzero(z > 1e-6)
     xs, ys, zs = x[idx], y[idx], zw[idx]
@@ -71,11 +82,54 @@ def seen_vertices(vertices: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth: n
     yc = xs * R[0, 1] + ys * R[1, 1] + zs * R[2, 1] - float(t @ R[:, 1])
     u = np.floor((K[0, 0] * xc + K[0, 1] * yc) / z + K[0, 2] + 0.5).astype(np.int64)
     v = np.floor((K[1, 0] * xc + K[1, 1] * yc) / z + K[1, 2] + 0.5).astype(np.int64)
+    return idx, u, v, z
+
+
+def splat_radius_px(spacing: np.ndarray, z: np.ndarray, focal: float) -> np.ndarray:
+    """float [n] px a vertex covers: 0.75 x its projected edge spacing + 1 px (module doc).
+
+    spacing: float [n] m; z: float [n] camera depth m; focal: pixels.
+    """
+    return 0.75 * focal * spacing / np.maximum(z, 1e-6) + 1.0
+
+
+def mesh_depth(vertices, spacing: np.ndarray, K: np.ndarray, c2w: np.ndarray,
+               shape: tuple[int, int], *, splat: bool = True,
+               max_radius_px: int = 4) -> np.ndarray:
+    """float32 [H, W] z-depth m of the mesh's own vertices (0 = no vertex: sky), no tracing.
+
+    A z-buffer: each pixel keeps the nearest camera z of the vertices projecting to it. With
+    `splat`, pixels no vertex lands on take the nearest z of the vertices whose splat disk
+    (`splat_radius_px`, at most `max_radius_px`) covers them, so the gaps between the
+    projections of a near surface get its depth; at a vertex's pixel a splat wins only where
+    it is more than its vertex's edge spacing nearer (a sparse occluder in front, not a
+    neighbour on the same slanted surface). Vertices projecting just outside the image do
+    not splat into it. vertices: float64 [V, 3] world m (or a `columns` tuple); spacing:
+    float [V] m (`vertex_spacing`); K [3, 3]; c2w [4, 4] camera-to-world; shape (H, W).
+    """
+    h, w = shape
+    idx, u, v, z = _project(vertices, K, c2w)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    idx, z, pix = idx[inside], z[inside], v[inside] * w + u[inside]
-    d = np.asarray(depth, np.float64).reshape(-1)[pix]
-    seen = (d > 0) & (np.abs(z - d) <= tol)
-    return idx[seen], pix[seen], z[seen]
+    at_vertex = np.full(h * w, np.inf)
+    np.minimum.at(at_vertex, v[inside] * w + u[inside], z[inside])
+    if not splat or idx.size == 0:
+        return np.where(np.isfinite(at_vertex), at_vertex, 0.0).astype(np.float32).reshape(h, w)
+    s = np.asarray(spacing, np.float64)[idx]
+    r = np.minimum(splat_radius_px(s, z, float(np.asarray(K)[0, 0])), float(max_radius_px))
+    disk = np.full(h * w, np.inf)  # nearest splat z, for pixels no vertex lands on
+    front = np.full(h * w, np.inf)  # nearest splat z + its edge spacing, the occlusion test
+    reach = int(np.floor(r.max()))
+    for dy in range(-reach, reach + 1):
+        for dx in range(-reach, reach + 1):
+            if dx == 0 and dy == 0:
+                continue
+            uu, vv = u + dx, v + dy
+            sel = (r * r >= dx * dx + dy * dy) & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+            pix = vv[sel] * w + uu[sel]
+            np.minimum.at(disk, pix, z[sel])
+            np.minimum.at(front, pix, z[sel] + s[sel])
+    out = np.where(np.isfinite(at_vertex) & (at_vertex <= front), at_vertex, disk)
+    return np.where(np.isfinite(out), out, 0.0).astype(np.float32).reshape(h, w)
 
 
 def columns(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -105,7 +159,7 @@ def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m
     zimg = np.zeros(h * w)
     zimg[upix] = z[first]
     rimg = np.zeros(h * w)
-    rimg[upix] = 0.75 * focal * radius_m[first] / np.maximum(z[first], 1e-6) + 1.0
+    rimg[upix] = splat_radius_px(radius_m[first], z[first], focal)
     empty = (out < 0).reshape(h, w)
     if not empty.any():
         return out.reshape(h, w)
