@@ -28,7 +28,10 @@ the vertex 22.6), nor do fragments (no GT vertex takes a small piece's label) or
 misses much (GT vertices > 5 cm from the mesh fixed: 28.4). The association's 3D labels of
 the same vertices score 72.2 / 78.7 / 73.2 (a vote of the field's own training labels:
 60.3 / 68.9 / 60.9): the field does not reproduce its supervision on the mesh, hence
-config.export.vertex_labels = "association".
+config.export.vertex_labels = "association". Retrained with field.semantic_feature_grad = 1
+(seeds 0 / 1) the field's mesh scores 70.1 / 75.6 mIoU, 63.5 / 59.3 mCov, the association's
+72.6 / 79.3, 68.4 / 69.1; the same shape of gap stays (at the test pixels 84.8 against the
+renders' 82.2; seed 0: 53.9 on GT vertices seen by 0-2 training views, 88.4 by > 15).
 """
 
 import json
