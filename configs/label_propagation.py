@@ -4,10 +4,10 @@ Run:  python experiments/label_propagation.py --config configs/label_propagation
 
 The synthetic room, 48 frames of 160x120; chairs unknown in every frame in the east half of
 the room. Field, sampling and batch as configs/smoke.py except the semantic head (base: 128
-hidden); stage 1, then stage 2 from it, for the base config's step counts (330, 380). The
-experiment scales the simulated DINOv2 patch to the frame (7 px here), so the feature grid is
-the base 320x240 frames' one. Measured (2 idle cores, about 45 s): hidden-chair accuracy 63% propagated vs 12%
-nearest-known-label filling (chair IoU 59% vs 12%).
+hidden); stage 1, then stage 2 from it, for the base config's step counts (330, 380).
+Features: the perception stage's backend (base: the pixel-only stand-in); the experiment
+scales the stand-in's DINOv2 patch to the frame (7 px here), so the feature grid is the base
+320x240 frames' one. Measured numbers: experiments/label_propagation.py.
 """
 
 import pathlib

@@ -1,23 +1,30 @@
 """Label propagation vs nearest-known-label filling with one class hidden in half the room.
 
   python experiments/label_propagation.py [--config configs/label_propagation.py] [--json]
-  python experiments/label_propagation.py --config.field.semantic_feature_grad=1.0  # paper's
+  python experiments/label_propagation.py --config.field.semantic_feature_grad=0.0  # detached v
+  python experiments/label_propagation.py --config.perception.features.backend=oracle  # GT!
 
 Trains stage 2 on the synthetic room's GT labels with chairs unknown in every frame in the
 east half of the room, then scores, on that half's pixels of the training views, the field's
 rendered semantic argmax against filling each unknown pixel with the label of the nearest
 labelled 3D point (panrecon_jax/propagation.py). Prints a table, or one JSON object.
-The second command gives the class loss's gradient to the distilled feature, as the paper's
-co-supervision does. Measured (configs/label_propagation.py, 2 shared CPU cores, 2-5 min
-each; hidden-chair accuracy / chair IoU / region accuracy in %):
-  nearest-known-label filling, every row                  12.2 / 12.2 / 91.3
-  160x120, patch 7     semantic_feature_grad 0 (default)  65.6 / 61.4 / 92.0
-                       semantic_feature_grad 1 (paper)    58.5 / 55.9 / 92.3
-  320x240 (--config.data.synthetic.{width,height}),
-    patch 14, --stride 4                             0    65.6 / 61.1 / 91.9
-                                                     1    44.6 / 42.9 / 90.8
-  160x120, --config.train.stage2_steps=1500          0    60.5 / 55.9 / 92.1
-                                                     1    56.1 / 53.0 / 92.9
+Features are the perception stage's (config.perception.features.backend): the default
+`simulated` is the pixel-only DINOv2 stand-in; `--config.perception.features.backend=oracle`
+makes them from the GT labels (an ORACLE upper bound, flagged in the output). The class
+loss's gradient share into the distilled feature is field.semantic_feature_grad (1 = the
+paper's co-supervision). Measured (configs/label_propagation.py: seed-drawn room of seed 0,
+48 frames of 160x120, patch 7, --stride 2; `--json`, on a loaded shared 2-core machine, about
+3 min each; hidden-chair accuracy / chair IoU / region accuracy in %):
+  nearest-known-label filling                                  37.5 / 37.5 / 96.8
+  pixel stand-in (simulated)   semantic_feature_grad 0         10.3 /  9.8 / 78.6
+                                                     1 (paper) 34.8 / 33.5 / 94.8
+  ORACLE (reads GT labels)                           0         78.5 / 74.3 / 96.4
+                                                     1         70.7 / 68.0 / 96.6
+On oracle features, whose tokens encode the GT class, detaching v propagates best; on the
+pixel stand-in the detached classifier fails (v holds too little class information) and the
+co-supervised field finds about as many hidden chairs as nearest-known filling, not more.
+(Before this room was seed-drawn, on a fixed layout whose east-half chairs stood far from
+every labelled one, nearest-known filling found 12%.)
 """
 
 import json
@@ -35,7 +42,7 @@ _CONFIG = config_flags.DEFINE_config_file(
     lock_config=True)
 _JSON = flags.DEFINE_bool("json", False, "Print one JSON object instead of a table.")
 _WORKDIR = flags.DEFINE_string("workdir", "", "Folder for the checkpoints (default: a temp dir).")
-_PATCH = flags.DEFINE_integer("patch", 0, "Simulated DINOv2 patch in pixels (0: 14 scaled to a "
+_PATCH = flags.DEFINE_integer("patch", 0, "Stand-in DINOv2 patch in pixels (0: 14 scaled to a "
                               "320 px wide frame, the base config's).")
 _STRIDE = flags.DEFINE_integer("stride", 2, "Score every k-th row and column of the views.")
 _CLASS = flags.DEFINE_string("hidden_class", "chair", "The thing class hidden in the region.")
@@ -55,7 +62,9 @@ def main(argv):
     with tempfile.TemporaryDirectory() as tmp:
         result = compare_propagation(config, scene, _WORKDIR.value or tmp, region=region,
                                      patch=patch, stride=_STRIDE.value, progress=not _JSON.value)
-    result["setting"] = {"frames": scene.num_frames, "size": [scene.width, scene.height],
+    backend = str(config.perception.features.backend)
+    result["setting"] = {"features_backend": backend, "frames": scene.num_frames,
+                         "size": [scene.width, scene.height],
                          "patch": patch, "stride": _STRIDE.value, "hidden_class": region.class_name,
                          "threshold_m": region.threshold(scene),
                          "semantic_feature_grad": float(config.field.semantic_feature_grad),
@@ -64,6 +73,8 @@ def main(argv):
     if _JSON.value:
         print(json.dumps(result))
         return
+    print(f"features: {backend}" + (" (ORACLE: made from the GT labels, not a benchmark)"
+                                    if result["features"]["reads_ground_truth"] else ""))
     print(f"{region.class_name} hidden where world axis {region.axis} > "
           f"{result['setting']['threshold_m']:.2f} m; {result['pixels']['hidden']} hidden of "
           f"{result['pixels']['evaluated']} scored pixels ({scene.num_frames} frames of "

@@ -3,10 +3,11 @@
 On a synthetic scene with ground truth, stage 2 is trained on the GT labels (remapped to the
 config's classes) except that one thing class is unknown (0) in every frame wherever its
 pixels back-project beyond the middle of the GT mesh's bounding box along one axis, so those
-objects are never labelled anywhere. Features are the GT-derived oracle DINOv2
-(perception/simulated_features.py, features.backend=oracle: it reads the GT ids), PCA'd to
-config.field.feature_dim as the perception stage does. Evaluated on training views over the
-region's pixels (every `stride`-th row and column):
+objects are never labelled anywhere. Features are those the perception stage would give
+(config.perception.features.backend: `simulated` = the pixel-only DINOv2 stand-in, or
+`oracle` = made from the GT ids, an upper bound that reads ground truth), built by the stage's
+make_feature_model and PCA'd by its own reduction into <workdir>/perception/. Evaluated on
+training views over the region's pixels (every `stride`-th row and column):
   propagated         the field's volume-rendered semantic argmax (as geometry.views.label_images)
   nearest_known      labelled pixels keep their label; unknown ones take the label of the
                      nearest labelled 3D point of any frame (evaluation.propagation)
@@ -29,9 +30,10 @@ from panrecon_jax.evaluation import propagation as prop
 from panrecon_jax.field import model
 from panrecon_jax.field.rays import Rays, image_rays
 from panrecon_jax.geometry.views import panoptic_from_probs
-from panrecon_jax.perception.features import fit_pca, sample_cells
-from panrecon_jax.perception.simulated_features import (DINO_PATCH, OracleFeatures,
-                                                        simulated_feature_map)
+from panrecon_jax.perception.pixel_features import PixelFeatures
+from panrecon_jax.perception.simulated_features import DINO_PATCH, OracleFeatures
+from panrecon_jax.perception.stage import _reduce_features as reduce_features
+from panrecon_jax.perception.stage import make_feature_model
 from panrecon_jax.train import loop
 from panrecon_jax.train.batcher import TrainData
 
@@ -51,27 +53,33 @@ class HiddenRegion:
         return float(0.5 * (lo + hi))
 
 
-def simulated_features(scene: Scene, config: ml_collections.ConfigDict, *,
-                       patch: int = DINO_PATCH) -> np.ndarray:
-    """float16 [N, h, w, D]: the oracle (GT-derived) DINOv2 of every frame, PCA'd to feature_dim.
+def perception_features(scene: Scene, config: ml_collections.ConfigDict, out: Path, *,
+                        patch: int = DINO_PATCH) -> np.ndarray:
+    """float16 [N, h, w, D]: every frame's features as the perception stage makes them.
 
-    Same model, seeds and PCA sampling as the perception stage's oracle backend; `patch` is
-    the ViT patch in pixels of these frames (the perception stage's is 14: pass less to keep
-    the grid of a larger frame when the frames are shrunk for a test).
+    The model is the stage's (make_feature_model, config.perception.features.backend) and
+    the PCA its reduction (one seeded fit over all frames' cells, perception.features.pca_dim),
+    written to `out` (raw_features/, pca.npz, features.npy). `patch` is the ViT patch in
+    pixels of these frames (the stage's is 14: pass less to keep a larger frame's grid when
+    the frames are shrunk for a test); only the stand-ins, which compute the grid, take it.
     """
-    model_ = OracleFeatures(scene, config)
-    seed = int(config.seed)
-    raw = np.stack([simulated_feature_map(
-        np.asarray(scene.semantic[i], np.int64), np.asarray(scene.instance[i], np.int64),
-        model_.emb, model_.offsets, noise=model_.noise, instance_scale=model_.instance_scale,
-        rng=np.random.default_rng([seed, i, 4]), patch=int(patch))
-        for i in range(scene.num_frames)])
-    n, h, w, c = raw.shape
-    picks = sample_cells(np.full(n, h * w), int(config.perception.features.pca_samples),
-                         np.random.default_rng([seed, 5]))
-    samples = np.concatenate([raw[i].reshape(-1, c)[k] for i, k in enumerate(picks)])
-    pca = fit_pca(samples, int(config.field.feature_dim))
-    return pca.transform(raw).astype(np.float16)
+    backend = config.perception.features.backend
+    feature_model = make_feature_model(scene, config)
+    if not isinstance(feature_model, (PixelFeatures, OracleFeatures)):
+        raise ValueError(f"perception.features.backend={backend!r}: the propagation check "
+                         "computes features of the synthetic scene: use 'simulated' (pixels) "
+                         "or 'oracle' (reads GT labels)")
+    if int(config.perception.features.pca_dim) != int(config.field.feature_dim):
+        raise ValueError(f"config.field.feature_dim={config.field.feature_dim} must equal "
+                         f"config.perception.features.pca_dim={config.perception.features.pca_dim}")
+    feature_model.patch = int(patch)  # both stand-ins pool to their `patch` grid at each call
+    raw_dir = Path(out) / "raw_features"
+    raw_dir.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(scene.names):
+        feat = np.asarray(feature_model(np.asarray(scene.rgb[i]), i, name), np.float16)
+        np.save(raw_dir / f"{name}.npy", feat)  # float16, as the stage stores them
+    reduce_features(Path(out), list(scene.names), config.perception.features, int(config.seed))
+    return np.load(Path(out) / "features.npy")
 
 
 def render_pixel_labels(params: dict, scene: Scene, norm: SceneNorm, field_cfg,
@@ -111,7 +119,8 @@ def compare_propagation(config: ml_collections.ConfigDict, scene: Scene, workdir
     scene: a synthetic Scene with GT labels and mesh (data.synthetic.make_synthetic_scene).
     Stage 2 starts from a stage-1 field trained first in workdir/stage1 when
     config.train.stage2_init == 'stage1', else from scratch. Returns {'propagated': scores,
-    'nearest_known': scores, 'pixels': counts, 'seconds': timings} (scores: class_scores).
+    'nearest_known': scores, 'pixels': counts, 'seconds': timings, 'features': the backend
+    and whether it reads ground truth} (scores: class_scores).
     """
     t0 = time.perf_counter()
     registry = class_registry(config)
@@ -128,11 +137,11 @@ def compare_propagation(config: ml_collections.ConfigDict, scene: Scene, workdir
     inside = prop.half_space(points, axis=region.axis, threshold=region.threshold(scene))
     semantic, instance, hidden = prop.hide_class(gt, inst.astype(np.uint16), inside,
                                                  class_id=class_id)
-    features = simulated_features(scene, config, patch=patch)
+    workdir = Path(workdir)
+    features = perception_features(scene, config, workdir / "perception", patch=patch)
     data = TrainData.from_scene(scene).with_labels(semantic, instance, features)
     norm = scene.normalization()
     t_data = time.perf_counter()
-    workdir = Path(workdir)
     init = None
     if config.train.stage2_init == "stage1":
         init = loop.train(config, 1, data, norm, workdir / "stage1", progress=progress)
@@ -154,5 +163,8 @@ def compare_propagation(config: ml_collections.ConfigDict, scene: Scene, workdir
             "pixels": {"evaluated": int(evaluated.sum()), "hidden": int(was_hidden.sum()),
                        "hidden_all": int(hidden.sum()),
                        "labelled_class": int((semantic == class_id).sum())},
+            "features": {"backend": str(config.perception.features.backend),
+                         "reads_ground_truth": config.perception.features.backend == "oracle",
+                         "patch": int(patch)},
             "seconds": {"data": t_data - t0, "train": t_train - t_data,
                         "render": time.perf_counter() - t_train}}

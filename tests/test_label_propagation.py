@@ -3,8 +3,10 @@
 The semantic head is classify o distill (field/model.py): class logits are a function of the
 distilled feature v. The end-to-end test hides every chair pixel in the east half of the
 synthetic room in every frame (evaluation/propagation.py, panrecon_jax/propagation.py) and
-checks that the stage-2 field finds more of those never-labelled chair pixels than filling
-each unknown pixel with the label of the nearest labelled 3D point (see that test's numbers).
+compares the stage-2 field's labels there with filling each unknown pixel with the label of
+the nearest labelled 3D point: on oracle features (read from GT) the field finds more hidden
+chair pixels; on the pixel-only stand-in it finds a third of them, fewer than nearest-known
+filling (see the tests' measured numbers).
 """
 
 import dataclasses
@@ -126,38 +128,65 @@ def test_class_scores_penalise_predicting_the_class_everywhere():
 
 
 # ---- end to end -------------------------------------------------------------------------
+# Setting (tiny, for CPU CI): configs/smoke.py with 20 frames of 80x60 (E2E), the semantic
+# head at the base config's 128 hidden units (smoke's 32 learns the rare chair class too
+# slowly for 400 steps), 18 samples per ray (no importance pass), 400 stage-2 steps from
+# scratch. The feature stand-in uses a 4 px patch: 14 px scaled from the base config's 320 px
+# frames to these 80 px ones, so the feature grid (15 x 20) is the base one (with 14 px an
+# 80x60 frame has 5 x 6 cells and a chair is a fraction of one). Scored on every 2nd row and
+# column of the training views' east half, seed-drawn room of seed 0. Chairs of one dining
+# set straddle the middle, so nearest-known filling is strong here (hidden-chair acc 0.46).
 
-def test_propagated_labels_beat_nearest_known_label_filling(tmp_path):
-    """Chairs never labelled in the east half of the room are found through the features.
+PATCH = round(DINO_PATCH * 80 / load_config(str(REPO / "configs" / "base.py"))
+              .data.synthetic.width)
 
-    Setting (tiny, for CPU CI): configs/smoke.py with 20 frames of 80x60, the semantic head at
-    the base config's 128 hidden units (smoke's 32 learns the rare chair class too slowly for
-    400 steps), 18 samples per ray (no importance pass) and 400 stage-2 steps from scratch, for
-    speed. The simulated DINOv2 (default noise) uses a 4 px patch: 14 px scaled from the base
-    config's 320 px frames to these 80 px ones, so the feature grid (15 x 20) is the base one;
-    with 14 px patches an 80x60 frame has 5 x 6 cells and a chair is a fraction of one cell.
-    Scored on every 2nd row and column of the training views' east half. Measured on the
-    seed-drawn room of seed 0 (realistic sensor, oracle features): hidden-chair accuracy 0.56
-    propagated vs 0.46 nearest-known, chair IoU 0.42 vs 0.46 (about 35 s on 2 shared cores).
-    On the earlier fixed layout, whose east-half chairs stood far from every labelled one,
-    it was 0.55 vs 0.14 and IoU 0.51 vs 0.14: there nearest-known filling had nothing close
-    to copy. Here chairs of one dining set straddle the middle, so nearest-known is strong;
-    propagation still finds more hidden chair pixels but no longer a better chair IoU
-    (its over-labelling costs as much). experiments/label_propagation.py runs the same at
-    160x120 and 320x240.
-    """
-    config = load_config(SMOKE, E2E)
+
+def _compare(tmp_path, **overrides):
+    config = load_config(SMOKE, {**E2E, **overrides})
     scene = make_synthetic_scene(config)
-    patch = round(DINO_PATCH * 80 / load_config(str(REPO / "configs" / "base.py"))
-                  .data.synthetic.width)
     result = compare_propagation(config, scene, tmp_path, region=HiddenRegion("chair", 0),
-                                 patch=patch, stride=2)
-    prop_s, near_s = result["propagated"], result["nearest_known"]
+                                 patch=PATCH, stride=2)
     print(result)
     assert result["pixels"]["hidden"] > 500 and result["pixels"]["labelled_class"] > 500
+    return config, scene, result
+
+
+def test_oracle_features_propagate_labels_beyond_nearest_known_filling(tmp_path):
+    """The mechanism, on ORACLE features (made from the GT labels): classes travel with v.
+
+    With the class loss detached from v (semantic_feature_grad 0) the class of a point is
+    read off its distilled feature alone, so chairs never labelled in the east half are found
+    where their features look like the labelled chairs'. Measured (oracle, grad 0):
+    hidden-chair accuracy 0.56 propagated vs 0.46 nearest-known, chair IoU 0.42 vs 0.46
+    (its over-labelling costs as much as it finds), region accuracy 0.90 vs 0.97.
+    """
+    with pytest.warns(UserWarning, match="oracle"):
+        _, _, result = _compare(tmp_path, **{"perception.features.backend": "oracle",
+                                             "field.semantic_feature_grad": 0.0})
+    assert result["features"]["reads_ground_truth"]
+    prop_s, near_s = result["propagated"], result["nearest_known"]
     assert prop_s["hidden_acc"] > near_s["hidden_acc"] + 0.05, result
     assert prop_s["class_iou"] > 0.3, result  # the chair class is found, not smeared everywhere
     assert prop_s["acc"] > 0.75, result  # the other classes of the region stay right
+
+
+def test_pixel_features_find_hidden_chairs_but_not_beyond_nearest_known(tmp_path):
+    """On the pixel-only stand-in (the default backend), co-supervised as the paper's.
+
+    Measured (simulated, semantic_feature_grad 1): hidden-chair accuracy 0.34 propagated vs
+    0.46 nearest-known, chair IoU 0.28 vs 0.46, region accuracy 0.92 vs 0.97: a third of the
+    never-labelled chair pixels are found, but appearance alone (wooden chairs look like the
+    wooden table) does not beat copying the nearest labelled point here. With grad 0 the
+    pixel features fail outright (0.06 / 0.05 / 0.73). The floors below are about 2/3 of the
+    measured values; they fail if the chair class is lost in the region.
+    """
+    config, scene, result = _compare(tmp_path, **{"field.semantic_feature_grad": 1.0})
+    assert result["features"] == {"backend": "simulated", "reads_ground_truth": False,
+                                  "patch": PATCH}
+    prop_s = result["propagated"]
+    assert prop_s["hidden_acc"] > 0.2, result
+    assert prop_s["class_iou"] > 0.18, result
+    assert prop_s["acc"] > 0.85, result
 
     # the per-pixel renderer is label_images restricted to the pixels
     from panrecon_jax.train import loop

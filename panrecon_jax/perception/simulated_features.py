@@ -115,7 +115,9 @@ def simulated_feature_map(sem: np.ndarray, inst: np.ndarray, emb: np.ndarray, of
 class OracleFeatures:
     """An oracle feature model: reads the scene's ground-truth labels (see module docstring)."""
 
-    def __init__(self, scene: Scene, config: ml_collections.ConfigDict):
+    def __init__(self, scene: Scene, config: ml_collections.ConfigDict, *,
+                 patch: int = DINO_PATCH):
+        self.patch = int(patch)  # ViT patch, pixels (as PixelFeatures)
         if not scene.has_labels:
             raise ValueError(f"perception.features.backend='oracle' needs ground-truth "
                              f"labels, but scene {scene.name!r} has none; use 'simulated' "
@@ -146,4 +148,5 @@ class OracleFeatures:
         inst = np.asarray(self.scene.instance[index], np.int64)
         return simulated_feature_map(sem, inst, self.emb, self.offsets, noise=self.noise,
                                      instance_scale=self.instance_scale,
-                                     rng=np.random.default_rng([self.seed, int(index), 4]))
+                                     rng=np.random.default_rng([self.seed, int(index), 4]),
+                                     patch=self.patch)
