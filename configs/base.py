@@ -250,9 +250,8 @@ def get_config() -> ml_collections.ConfigDict:
     # 160x120 street it left 44% of sky holes untraced but saved less time than its build took)
     a.sky_cells = 0
     # depth where the sensor has holes: field = sphere-trace every hole pixel on the stage-1 field;
-    # mesh = a z-buffer of the stage-1 mesh's own vertices, splatted over their spacing (ours;
-    # visibility.mesh_depth). 20-frame 160x120 street: 24 s -> 0.24 s, mCov 0.071 -> 0.085,
-    # PQ 33.7 -> 33.4, but its hole depth is far cruder (median error 3.9 m vs 0.42 m)
+    # mesh = a z-buffer raster of the stage-1 mesh's faces (ours; visibility.mesh_depth; sky: no
+    # face, 0). 20-frame 160x120 street: 24.5 s -> 0.7 s, mCov 0.071 -> 0.071, PQ 33.7 -> 33.4
     a.hole_depth = "field"
 
     # ---------------- eval ----------------

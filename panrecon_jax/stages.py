@@ -139,20 +139,17 @@ def _gt_boxes(r) -> np.ndarray | None:
 
 
 def _fallback_depth(r, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
-    """The depth of the holes: sphere-traced on the stage-1 field, or the stage-1 mesh's
-    vertex z-buffer (config.association.hole_depth); None if the depth has no holes."""
+    """The depth of the holes: sphere-traced on the stage-1 field, or a z-buffer raster of the
+    stage-1 mesh (config.association.hole_depth); None if the depth has no holes."""
     holes = _hole_share(depth)
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
     if str(r.config.association.hole_depth) == "mesh":
-        from panrecon_jax.association import superfaces, visibility
+        from panrecon_jax.association import visibility
 
-        r.log(f"  {holes:.1%} of depth pixels are holes: the stage-1 mesh's vertex z-buffer")
-        v = np.asarray(mesh.vertices, np.float64)
-        spacing = visibility.vertex_spacing(v, superfaces.mesh_edges(np.asarray(mesh.faces),
-                                                                     len(v)))
-        cols = visibility.columns(v)
-        return np.stack([visibility.mesh_depth(cols, spacing, scene.K[i], scene.c2w[i],
+        r.log(f"  {holes:.1%} of depth pixels are holes: a z-buffer raster of the stage-1 mesh")
+        cols, faces = visibility.columns(mesh.vertices), np.asarray(mesh.faces)
+        return np.stack([visibility.mesh_depth(cols, faces, scene.K[i], scene.c2w[i],
                                                (scene.height, scene.width))
                          for i in range(scene.num_frames)])
     from panrecon_jax.geometry.views import empty_space, fill_depth_holes

@@ -1,4 +1,4 @@
-"""visibility.mesh_depth: the stage-1 mesh's vertex z-buffer that fills depth holes."""
+"""visibility.mesh_depth: the z-buffer raster of the stage-1 mesh that fills depth holes."""
 
 import numpy as np
 import pytest
@@ -12,58 +12,68 @@ K = np.array([[10.0, 0.0, 8.0], [0.0, 10.0, 6.0], [0.0, 0.0, 1.0]])
 C2W = np.eye(4)  # camera at the origin looking down +z (docs/conventions.md)
 
 
-def _brute_force(vertices: np.ndarray) -> np.ndarray:
-    """Per pixel, the least z of the vertices whose rounded projection lands on it."""
+def _brute_force(vertices: np.ndarray, faces: np.ndarray, near_m: float) -> np.ndarray:
+    """Per pixel centre, the least z where its ray meets a face (Moller-Trumbore, in 3D)."""
     out = np.zeros((H, W))
+    kinv = np.linalg.inv(K)
     for y in range(H):
         for x in range(W):
+            d = kinv @ np.array([x, y, 1.0])  # z = 1: the hit's t is its z-depth
             best = np.inf
-            for p in vertices:
-                if p[2] <= 1e-6:
+            for f in faces:
+                a, b, c = vertices[f]
+                if min(a[2], b[2], c[2]) <= near_m:
                     continue
-                u = int(np.floor(K[0, 0] * p[0] / p[2] + K[0, 2] + 0.5))
-                v = int(np.floor(K[1, 1] * p[1] / p[2] + K[1, 2] + 0.5))
-                if (u, v) == (x, y):
-                    best = min(best, p[2])
+                e1, e2 = b - a, c - a
+                p = np.cross(d, e2)
+                det = e1 @ p
+                if abs(det) < 1e-12:
+                    continue
+                s = -a
+                u = (s @ p) / det
+                q = np.cross(s, e1)
+                v = (d @ q) / det
+                if u >= 0 and v >= 0 and u + v <= 1:
+                    best = min(best, (e2 @ q) / det)
             out[y, x] = best if np.isfinite(best) else 0.0
     return out
 
 
-def test_zbuffer_equals_brute_force_min():
+def test_raster_equals_brute_force_ray_casting():
     rng = np.random.default_rng(0)
-    v = np.column_stack([rng.uniform(-3, 3, 300), rng.uniform(-2, 2, 300), rng.uniform(-1, 6, 300)])
-    got = visibility.mesh_depth(v, np.full(300, 0.1), K, C2W, (H, W), splat=False)
-    np.testing.assert_allclose(got, _brute_force(v), atol=1e-5)
-    assert (got > 0).any() and (got == 0).any()
+    n = 30
+    v = np.column_stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(-0.5, 6, n)])
+    faces = rng.integers(0, n, (8, 3))
+    got = visibility.mesh_depth(v, faces, K, C2W, (H, W), chunk=37)  # several chunks
+    want = _brute_force(v, faces, 0.05)
+    # a pixel centre exactly on an edge may fall either way: allow a handful of them
+    differ = ~np.isclose(got, want, atol=1e-4)
+    assert differ.sum() <= 2, (got, want)
+    assert (got > 0).sum() > 20 and (got == 0).any()
 
 
-def test_vertex_behind_another_is_occluded_and_sky_stays_zero():
-    # two vertices on the optical axis (pixel (8, 6)): the far one is hidden
-    v = np.array([[0.0, 0.0, 5.0], [0.0, 0.0, 2.0]])
-    for splat in (False, True):
-        d = visibility.mesh_depth(v, np.full(2, 0.05), K, C2W, (H, W), splat=splat)
-        assert d[6, 8] == pytest.approx(2.0)
-        covered = d > 0
-        # sky: no vertex projects or splats there (radius 0.75 * 10 * 0.05 / 2 + 1 ~ 1.2 px)
-        assert covered.sum() == (1 if not splat else 5)
-        assert (d[~covered] == 0).all()
+def test_a_face_behind_another_is_occluded_and_sky_stays_zero():
+    # a small near triangle in front of a large far one; the image corners see neither
+    far = np.array([[-3.0, -2.0, 5.0], [3.0, -2.0, 5.0], [0.0, 2.0, 5.0]])
+    near = np.array([[-0.2, -0.2, 2.0], [0.2, -0.2, 2.0], [0.0, 0.2, 2.0]])
+    v = np.vstack([far, near])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    for order in (faces, faces[::-1]):
+        d = visibility.mesh_depth(v, order, K, C2W, (H, W))
+        assert d[6, 8] == pytest.approx(2.0)  # the optical axis meets both: the near one wins
+        assert d[6, 6] == pytest.approx(5.0)  # outside the near triangle: the far one
+        assert d[0, 0] == 0 and d[11, 15] == 0  # sky: no face there
+        assert set(np.unique(d).round(4)) == {0.0, 2.0, 5.0}  # both faces are flat in z
 
 
-def test_splat_fills_gaps_and_a_sparse_occluder_wins():
-    # a far wall dense in the image, a near sparse plate (spacing 0.4 m) in front of its middle
-    ys, xs = np.mgrid[-6:7, -8:9].astype(np.float64)
-    wall = np.column_stack([xs.ravel() * 1.0, ys.ravel() * 1.0, np.full(xs.size, 10.0)])
-    py, px = np.mgrid[-1:2, -1:2].astype(np.float64)
-    plate = np.column_stack([px.ravel() * 0.4, py.ravel() * 0.4, np.full(px.size, 2.0)])
-    v = np.vstack([wall, plate])
-    spacing = np.r_[np.full(len(wall), 1.0), np.full(len(plate), 0.4)]
-    d = visibility.mesh_depth(v, spacing, K, C2W, (H, W), splat=True)
-    nosplat = visibility.mesh_depth(v, spacing, K, C2W, (H, W), splat=False)
-    # the plate's vertices land 2 px apart: wall vertices land in the gaps between them
-    assert nosplat[6, 9] == pytest.approx(10.0)
-    assert d[6, 9] == pytest.approx(2.0)  # the plate's splats hide the wall there
-    assert (d > 0).all()  # the wall's splats (1 px apart) leave no gap
-    assert d[0, 0] == pytest.approx(10.0)
+def test_slanted_face_has_perspective_correct_depth():
+    # a plane z = 3 + 0.5 y: each pixel's depth is where its ray meets that plane
+    v = np.array([[-3.0, -2.0, 2.0], [3.0, -2.0, 2.0], [0.0, 2.0, 4.0]])
+    d = visibility.mesh_depth(v, np.array([[0, 1, 2]]), K, C2W, (H, W))
+    ys, xs = np.nonzero(d > 0)
+    ray_y = (ys - K[1, 2]) / K[1, 1]  # y = ray_y * z on the ray
+    np.testing.assert_allclose(d[ys, xs], 3.0 / (1.0 - 0.5 * ray_y), rtol=1e-5)
+    assert ys.size > 10
 
 
 def test_hole_depth_is_validated():

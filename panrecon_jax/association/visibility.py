@@ -85,51 +85,65 @@ def _project(vertices, K: np.ndarray, c2w: np.ndarray):
     return idx, u, v, z
 
 
-def splat_radius_px(spacing: np.ndarray, z: np.ndarray, focal: float) -> np.ndarray:
-    """float [n] px a vertex covers: 0.75 x its projected edge spacing + 1 px (module doc).
+def mesh_depth(vertices, faces: np.ndarray, K: np.ndarray, c2w: np.ndarray,
+               shape: tuple[int, int], *, near_m: float = 0.05,
+               chunk: int = 1 << 21) -> np.ndarray:
+    """float32 [H, W] z-depth m of the nearest mesh face at each pixel centre (0 = none: sky).
 
-    spacing: float [n] m; z: float [n] camera depth m; focal: pixels.
-    """
-    return 0.75 * focal * spacing / np.maximum(z, 1e-6) + 1.0
-
-
-def mesh_depth(vertices, spacing: np.ndarray, K: np.ndarray, c2w: np.ndarray,
-               shape: tuple[int, int], *, splat: bool = True,
-               max_radius_px: int = 4) -> np.ndarray:
-    """float32 [H, W] z-depth m of the mesh's own vertices (0 = no vertex: sky), no tracing.
-
-    A z-buffer: each pixel keeps the nearest camera z of the vertices projecting to it. With
-    `splat`, pixels no vertex lands on take the nearest z of the vertices whose splat disk
-    (`splat_radius_px`, at most `max_radius_px`) covers them, so the gaps between the
-    projections of a near surface get its depth; at a vertex's pixel a splat wins only where
-    it is more than its vertex's edge spacing nearer (a sparse occluder in front, not a
-    neighbour on the same slanted surface). Vertices projecting just outside the image do
-    not splat into it. vertices: float64 [V, 3] world m (or a `columns` tuple); spacing:
-    float [V] m (`vertex_spacing`); K [3, 3]; c2w [4, 4] camera-to-world; shape (H, W).
+    A z-buffer raster of the faces, vectorised over (face, pixel of its bounding box) pairs,
+    `chunk` pairs at a time: each pixel centre inside a projected triangle takes its
+    perspective-correct z (1/z interpolated in the image), the least over the faces. Faces
+    with a vertex nearer than `near_m` (the hole tracer's near plane) are left out, not
+    clipped. vertices: float64 [V, 3] world m (or a `columns` tuple); faces: int [F, 3];
+    K [3, 3]; c2w [4, 4] camera-to-world; shape (H, W). Pixel centres at integer (u, v), as
+    `seen_vertices` rounds (docs/conventions.md).
     """
     h, w = shape
-    idx, u, v, z = _project(vertices, K, c2w)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    at_vertex = np.full(h * w, np.inf)
-    np.minimum.at(at_vertex, v[inside] * w + u[inside], z[inside])
-    if not splat or idx.size == 0:
-        return np.where(np.isfinite(at_vertex), at_vertex, 0.0).astype(np.float32).reshape(h, w)
-    s = np.asarray(spacing, np.float64)[idx]
-    r = np.minimum(splat_radius_px(s, z, float(np.asarray(K)[0, 0])), float(max_radius_px))
-    disk = np.full(h * w, np.inf)  # nearest splat z, for pixels no vertex lands on
-    front = np.full(h * w, np.inf)  # nearest splat z + its edge spacing, the occlusion test
-    reach = int(np.floor(r.max()))
-    for dy in range(-reach, reach + 1):
-        for dx in range(-reach, reach + 1):
-            if dx == 0 and dy == 0:
-                continue
-            uu, vv = u + dx, v + dy
-            sel = (r * r >= dx * dx + dy * dy) & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-            pix = vv[sel] * w + uu[sel]
-            np.minimum.at(disk, pix, z[sel])
-            np.minimum.at(front, pix, z[sel] + s[sel])
-    out = np.where(np.isfinite(at_vertex) & (at_vertex <= front), at_vertex, disk)
-    return np.where(np.isfinite(out), out, 0.0).astype(np.float32).reshape(h, w)
+    x, y, zw = vertices if isinstance(vertices, tuple) else columns(vertices)
+    c2w = np.asarray(c2w, np.float64)
+    K = np.asarray(K, np.float64)
+    R, t = c2w[:3, :3], c2w[:3, 3]
+    xc = x * R[0, 0] + y * R[1, 0] + zw * R[2, 0] - float(t @ R[:, 0])
+    yc = x * R[0, 1] + y * R[1, 1] + zw * R[2, 1] - float(t @ R[:, 1])
+    z = x * R[0, 2] + y * R[1, 2] + zw * R[2, 2] - float(t @ R[:, 2])
+    zs = np.maximum(z, 1e-9)
+    u = (K[0, 0] * xc + K[0, 1] * yc) / zs + K[0, 2]
+    v = (K[1, 0] * xc + K[1, 1] * yc) / zs + K[1, 2]
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    f = f[(z[f] > near_m).all(1)]
+    fu, fv, fz = u[f], v[f], z[f]  # [F, 3] each
+    area = ((fu[:, 1] - fu[:, 0]) * (fv[:, 2] - fv[:, 0])
+            - (fu[:, 2] - fu[:, 0]) * (fv[:, 1] - fv[:, 0]))
+    u0 = np.clip(np.ceil(fu.min(1)), 0, w).astype(np.int64)
+    u1 = np.clip(np.floor(fu.max(1)), -1, w - 1).astype(np.int64)
+    v0 = np.clip(np.ceil(fv.min(1)), 0, h).astype(np.int64)
+    v1 = np.clip(np.floor(fv.max(1)), -1, h - 1).astype(np.int64)
+    keep = (u1 >= u0) & (v1 >= v0) & (np.abs(area) > 1e-12)
+    f_ids = np.flatnonzero(keep)
+    bw = (u1 - u0 + 1)[f_ids]
+    count = bw * (v1 - v0 + 1)[f_ids]
+    buf = np.full(h * w, np.inf)
+    ends = np.cumsum(count)
+    start = 0
+    while start < f_ids.size:
+        base = int(ends[start - 1]) if start else 0
+        stop = max(int(np.searchsorted(ends, base + chunk, side="right")), start + 1)
+        n = count[start:stop]
+        sel = np.repeat(np.arange(start, stop), n)
+        k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        fi = f_ids[sel]
+        px = u0[fi] + k % bw[sel]
+        py = v0[fi] + k // bw[sel]
+        a, b, c = fu[fi].T, fv[fi].T, fz[fi].T
+        # barycentric weights of the pixel centre (edge functions over the signed area)
+        w0 = ((a[1] - px) * (b[2] - py) - (a[2] - px) * (b[1] - py)) / area[fi]
+        w1 = ((a[2] - px) * (b[0] - py) - (a[0] - px) * (b[2] - py)) / area[fi]
+        w2 = 1.0 - w0 - w1
+        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+        depth = 1.0 / (w0 / c[0] + w1 / c[1] + w2 / c[2])[inside]
+        np.minimum.at(buf, (py * w + px)[inside], depth)
+        start = stop
+    return np.where(np.isfinite(buf), buf, 0.0).astype(np.float32).reshape(h, w)
 
 
 def columns(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,7 +173,7 @@ def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m
     zimg = np.zeros(h * w)
     zimg[upix] = z[first]
     rimg = np.zeros(h * w)
-    rimg[upix] = splat_radius_px(radius_m[first], z[first], focal)
+    rimg[upix] = 0.75 * focal * radius_m[first] / np.maximum(z[first], 1e-6) + 1.0
     empty = (out < 0).reshape(h, w)
     if not empty.any():
         return out.reshape(h, w)
