@@ -176,9 +176,10 @@ def test_pixel_features_find_hidden_chairs_but_not_beyond_nearest_known(tmp_path
     Measured (simulated, semantic_feature_grad 1): hidden-chair accuracy 0.34 propagated vs
     0.46 nearest-known, chair IoU 0.28 vs 0.46, region accuracy 0.92 vs 0.97: a third of the
     never-labelled chair pixels are found, but appearance alone (wooden chairs look like the
-    wooden table) does not beat copying the nearest labelled point here. With grad 0 the
-    pixel features fail outright (0.06 / 0.05 / 0.73). The floors below are about 2/3 of the
-    measured values; they fail if the chair class is lost in the region.
+    wooden table) does not beat copying the nearest labelled point here (nor on seeds 1 and
+    2: hidden-chair 0.40 vs 0.53, 0.51 vs 0.71). With grad 0 the pixel features fail outright
+    (0.06 / 0.05 / 0.73). The floors below are about 2/3 of the seed-0 values; they fail if
+    the chair class is lost in the region.
     """
     config, scene, result = _compare(tmp_path, **{"field.semantic_feature_grad": 1.0})
     assert result["features"] == {"backend": "simulated", "reads_ground_truth": False,
