@@ -251,7 +251,8 @@ def get_config() -> ml_collections.ConfigDict:
     a.sky_cells = 0
     # depth where the sensor has holes: field = sphere-trace every hole pixel on the stage-1 field;
     # mesh = a z-buffer raster of the stage-1 mesh's faces (ours; visibility.mesh_depth; sky: no
-    # face, 0). 20-frame 160x120 street: 24.5 s -> 0.7 s, mCov 0.071 -> 0.071, PQ 33.7 -> 33.4
+    # face, 0). 20-frame 160x120 street, seeds 0-2: hole depth 22-25 s -> 0.4-0.7 s, 2D mIoU and
+    # PQ equal, but mCov 0.113 -> 0.109 (lower on each seed), so field stays the default
     a.hole_depth = "field"
 
     # ---------------- eval ----------------

@@ -9,6 +9,8 @@ project to one pixel) when that vertex is close enough to cover it
 on a regular mesh) and the pixel's depth agrees with the vertex depth within `tol`: a cheap,
 vectorised stand-in for a z-buffer raster of the faces (seen vertices already passed the
 depth test, so no second z-test is needed). Pixels without depth stay uncovered (-1).
+`mesh_depth` is a z-buffer raster of the mesh's faces: the hole depth of
+config.association.hole_depth='mesh' (no sphere tracing; pixels no face covers stay 0).
 
 Images here may be subsampled by `stride`: pixel [i, j] of the coarse image is pixel
 [i * stride, j * stride] of the full one, and `scaled_intrinsics` gives the matching K.
