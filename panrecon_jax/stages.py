@@ -8,6 +8,9 @@ its package supports it: perception per frame, training from the last checkpoint
 from __future__ import annotations
 
 import functools
+import shutil
+import tempfile
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -111,9 +114,16 @@ def run_association(r) -> None:
     mesh = load_mesh_ply(r.path("stage1", "mesh.ply"))
     labels, _ = load_perception(r.dir, scene.names, lazy=True)
     depth = scene.depth  # read a frame at a time where the loader is lazy (LazyFrames)
-    rendered = _fallback_depth(r, scene, depth, mesh)
-    result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes, r.config.association,
-                       rendered_depth=rendered, gt_boxes_of=_gt_boxes(r))
+    # the hole depth goes to a memory-mapped file a frame at a time (long scenes: no stack);
+    # a killed run's leftover is removed (this run holds the workdir's lock)
+    for stale in r.dir.glob(".hole_depth_*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix=".hole_depth_", dir=r.dir) as tmp:
+        rendered = _fallback_depth(r, scene, depth, mesh, Path(tmp) / "hole_depth.npy")
+        result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes,
+                           r.config.association, rendered_depth=rendered,
+                           gt_boxes_of=_gt_boxes(r))
+        del rendered
     save_association(result, r.dir)
     what = (f"per-frame labels passed on, no 3D instances (up to {result.num_instances} masks "
             "a frame)" if result.stats.get("per_frame_masks") is not None
@@ -138,9 +148,12 @@ def _gt_boxes(r) -> np.ndarray | None:
                           r.classes.thing_mask()[sem])[1]
 
 
-def _fallback_depth(r, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
-    """The depth of the holes: sphere-traced on the stage-1 field, or a z-buffer raster of the
-    stage-1 mesh (config.association.hole_depth); None if the depth has no holes."""
+def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray | None:
+    """float32 [N, H, W] m memory-mapped from `path`: the depth of the holes, sphere-traced on
+    the stage-1 field or a z-buffer raster of the stage-1 mesh (config.association.hole_depth);
+    None if the depth has no holes."""
+    from panrecon_jax.streaming import save_npy_frames
+
     holes = _hole_share(depth)
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
@@ -149,9 +162,9 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
 
         r.log(f"  {holes:.1%} of depth pixels are holes: a z-buffer raster of the stage-1 mesh")
         cols, faces = visibility.columns(mesh.vertices), np.asarray(mesh.faces)
-        return np.stack([visibility.mesh_depth(cols, faces, scene.K[i], scene.c2w[i],
-                                               (scene.height, scene.width))
-                         for i in range(scene.num_frames)])
+        save_npy_frames(path, scene.num_frames, lambda i: visibility.mesh_depth(
+            cols, faces, scene.K[i], scene.c2w[i], (scene.height, scene.width)), np.float32)
+        return np.load(path, mmap_mode="r")
     from panrecon_jax.geometry.views import empty_space, fill_depth_holes
     from panrecon_jax.train import loop
 
@@ -164,9 +177,16 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
     if empty is not None:
         r.log(f"  sky test: {empty.near.mean():.2%} of {cells}^3 cells near the surface "
               f"({empty.num_queries} SDF queries); rays passing none are not traced")
-    return np.stack([fill_depth_holes(params, r.norm, r.config.field, scene.K[i], scene.c2w[i],
-                                      depth[i], empty=empty)
-                     for i in tqdm(range(scene.num_frames), desc="hole depth", leave=False)])
+    bar = tqdm(total=scene.num_frames, desc="hole depth", leave=False)
+
+    def traced(i: int) -> np.ndarray:
+        bar.update()
+        return fill_depth_holes(params, r.norm, r.config.field, scene.K[i], scene.c2w[i],
+                                depth[i], empty=empty)
+
+    save_npy_frames(path, scene.num_frames, traced, np.float32)
+    bar.close()
+    return np.load(path, mmap_mode="r")
 
 
 # ---- stage 2 ----------------------------------------------------------------------------

@@ -98,7 +98,6 @@ def test_pipeline_runs_on_the_segment_through_association(kitti_root, tmp_path):
     config = load_config(f"configs/kitti360.py:{SEQ},{SEGMENT_START}", {
         **smoke_sizes(), "data.path": str(root), "data.max_frames": SEGMENT_FRAMES,
         "data.test_every": 0, "train.stage1_steps": 20, "workdir": str(tmp_path / "run"),
-        "association.sky_cells": 32,  # the sky test of the hole tracing (tests/test_hole_tracing.py)
         "pipeline.stop_after": "association"})
     assert not config_problems(config)
     scene = load_scene(config)
@@ -111,7 +110,8 @@ def test_pipeline_runs_on_the_segment_through_association(kitti_root, tmp_path):
     for rel in ("stage1/mesh.ply", "perception/done.json", "association/done.json"):
         assert (run / rel).is_file(), rel
     assert any("of depth pixels are holes" in line for line in logs)  # sparse LiDAR
-    assert any("sky test:" in line for line in logs)
+    assert any("z-buffer raster of the stage-1 mesh" in line for line in logs)  # the default
+    assert not list(run.glob(".hole_depth_*"))  # its memory-mapped file is gone
 
 
 def test_broken_velodyne_scans_are_named_by_the_frame_checks(kitti_root, tmp_path):
