@@ -154,7 +154,7 @@ def get_config() -> ml_collections.ConfigDict:
     f.instance_layers = 1
     f.feature_dim = 64  # distilled DINO feature (PCA dimension)
     f.feature_propagation = True  # distil DINO features into v (False: no feature loss, the class loss trains v end to end; the paper's ablation)
-    f.semantic_feature_grad = 1.0  # class-loss gradient share into v: 1 = the paper's co-supervision (0 = detached v: honest room s0 mIoU 31 vs 82, docs/benchmark.md)
+    f.semantic_feature_grad = 1.0  # class-loss gradient share into v: 1 = the paper's co-supervision (0 = detached v: honest room s0 mIoU 31 vs 82, docs/method.md)
     f.max_instances = 64  # instance slots incl. slot 0 = none
     f.init_s0 = 0.4  # xi = exp(10 s0)
     f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours

@@ -27,7 +27,7 @@ field.semantic_feature_grad: 1 (the default) is the paper's co-supervision; 0 tr
 classifier on detached v. Detaching propagated labels best with the oracle features that
 encode the GT class (experiments/label_propagation.py), but with features computed from
 pixels alone, v carries too little class information: room seed 0 of the honest benchmark
-scored 2D mIoU 31.4 detached against 82.2 co-supervised (docs/benchmark.md).
+scored 2D mIoU 31.4 detached against 82.2 co-supervised (docs/method.md).
 """
 
 from __future__ import annotations
