@@ -50,6 +50,16 @@ def render(parts, c2w):
             frames["instance"])
 
 
+def chair_beside_table(num_views: int):
+    """(mesh, K, c2w, depth, GT instance [n, H, W], per-frame GT labels) of a chair beside a
+    table seen along an orbit of num_views cameras (random per-frame ids, seed 0)."""
+    parts = box_parts([(-0.3, 0.0, 0.2), (0.3, 0.0, 0.2)], [(0.25, 0.25, 0.2)] * 2,
+                      [CHAIR, TABLE])
+    c2w = orbit(num_views)
+    mesh, K, depth, sem, inst = render(parts, c2w)
+    return mesh, K, c2w, depth, inst, gt_labels(sem, inst, np.random.default_rng(0))
+
+
 def seen_once(mesh, K, c2w, depth, tol=0.05) -> np.ndarray:
     """bool [V]: vertices some frame sees (a box's bottom face on the floor is never seen)."""
     seen = np.zeros(len(mesh.vertices), bool)

@@ -9,6 +9,7 @@ import numpy as np
 from panrecon_jax.config import load_config
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import Scene
+from panrecon_jax.perception import stage as perception_stage
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -62,3 +63,22 @@ def toy_scene(config, *, num_frames: int = 6, hw: tuple[int, int] = (120, 160)) 
                  depth=np.full((num_frames, h, w), 2.0, np.float32), K=K, c2w=c2w,
                  names=[f"frame{f:03d}" for f in range(num_frames)], classes=reg,
                  semantic=sem, instance=inst, name="toy")
+
+
+_MAKE_MASK_MODEL = perception_stage.make_mask_model  # the real factory, before tests patch it
+
+
+def count_mask_calls(monkeypatch, calls: list, fail_at: int | None = None) -> None:
+    """Make the perception stage's mask model record the frames it computes in `calls` (and
+    stop at frame `fail_at` as a kill would), wrapping the real factory."""
+    def make(scene, config):
+        model = _MAKE_MASK_MODEL(scene, config)
+
+        def run(rgb, index, name):
+            if index == fail_at:
+                raise KeyboardInterrupt("killed")
+            calls.append(index)
+            return model(rgb, index, name)
+        return run
+
+    monkeypatch.setattr(perception_stage, "make_mask_model", make)

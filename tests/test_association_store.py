@@ -30,11 +30,7 @@ def test_association_package_imports_no_jax():
 def test_save_and_load_round_trip(tmp_path, method):
     cfg = load_config(str(REPO / "configs" / "smoke.py")).association
     cfg.method = method
-    parts = sc.box_parts([(-0.3, 0.0, 0.2), (0.3, 0.0, 0.2)], [(0.25, 0.25, 0.2)] * 2,
-                         [sc.CHAIR, sc.TABLE])
-    c2w = sc.orbit(6)
-    mesh, K, depth, sem, inst = sc.render(parts, c2w)
-    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    mesh, K, c2w, depth, _, labels = sc.chair_beside_table(6)
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
     assert not is_complete(tmp_path)
     with pytest.raises(FileNotFoundError, match="done.json"):

@@ -46,11 +46,7 @@ def cfg():
 
 
 def test_tracker_keeps_two_ids_through_a_smooth_orbit(cfg):
-    parts = sc.box_parts([(-0.3, 0.0, 0.2), (0.3, 0.0, 0.2)], [(0.25, 0.25, 0.2)] * 2,
-                         [sc.CHAIR, sc.TABLE])
-    c2w = sc.orbit(12)
-    mesh, K, depth, sem, inst = sc.render(parts, c2w)
-    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    mesh, K, c2w, depth, inst, labels = sc.chair_beside_table(12)
     res = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
     assert res.method == "tracking" and res.num_instances == 2
     assert res.segment is None and res.graph is None

@@ -35,11 +35,7 @@ def test_lazy_sequence_reads_on_access_keeps_one_item():
 def test_association_of_lazy_frames_equals_lists(tmp_path, method):
     cfg = load_config(str(CONFIGS / "smoke.py")).association
     cfg.method = method
-    parts = sc.box_parts([(-0.3, 0.0, 0.2), (0.3, 0.0, 0.2)], [(0.25, 0.25, 0.2)] * 2,
-                         [sc.CHAIR, sc.TABLE])
-    c2w = sc.orbit(6)
-    mesh, K, depth, sem, inst = sc.render(parts, c2w)
-    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    mesh, K, c2w, depth, _, labels = sc.chair_beside_table(6)
     eager = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
     reads = []
     lazy_labels = LazySequence(len(labels), lambda f: reads.append(f) or labels[f])

@@ -5,27 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from panrecon_jax.perception import stage
 from panrecon_jax.perception.stage import load_perception, run_perception
 from panrecon_jax.workdir import write_png
-from perception_toy import toy_config, toy_scene
-
-MAKE_MASK_MODEL = stage.make_mask_model  # the real factory, before any test patches it
-
-
-def _counting_masks(monkeypatch, calls: list, fail_at: int | None = None) -> None:
-    """Make the mask model record the frames it computes (and stop at `fail_at`, a kill)."""
-    def make(scene, config):
-        model = MAKE_MASK_MODEL(scene, config)
-
-        def run(rgb, index, name):
-            if index == fail_at:
-                raise KeyboardInterrupt("killed")
-            calls.append(index)
-            return model(rgb, index, name)
-        return run
-
-    monkeypatch.setattr(stage, "make_mask_model", make)
+from perception_toy import count_mask_calls, toy_config, toy_scene
 
 
 def test_resume_recomputes_frames_whose_files_are_damaged(tmp_path, monkeypatch):
@@ -36,7 +18,7 @@ def test_resume_recomputes_frames_whose_files_are_damaged(tmp_path, monkeypatch)
     clean, clean_feats = load_perception(tmp_path / "clean")
 
     work = tmp_path / "work"
-    _counting_masks(monkeypatch, calls, fail_at=4)
+    count_mask_calls(monkeypatch, calls, fail_at=4)
     with pytest.raises(KeyboardInterrupt):
         run_perception(scene, config, work)
     assert calls == [0, 1, 2, 3]
@@ -52,7 +34,7 @@ def test_resume_recomputes_frames_whose_files_are_damaged(tmp_path, monkeypatch)
     write_png(out / "frame003.instance.png", np.full((120, 160), 99, np.uint16))
 
     calls.clear()
-    _counting_masks(monkeypatch, calls)
+    count_mask_calls(monkeypatch, calls)
     run_perception(scene, config, work)
     assert calls == [0, 1, 2, 3, 4, 5]  # the four damaged frames and the two never done
     again, feats = load_perception(work)
@@ -66,11 +48,11 @@ def test_resume_trusts_intact_frames(tmp_path, monkeypatch):
     config = toy_config()
     scene = toy_scene(config)
     calls: list[int] = []
-    _counting_masks(monkeypatch, calls, fail_at=3)
+    count_mask_calls(monkeypatch, calls, fail_at=3)
     with pytest.raises(KeyboardInterrupt):
         run_perception(scene, config, tmp_path)
     (tmp_path / "perception" / "raw_features" / "frame001.npy").write_bytes(b"\x93NUMPY")
     calls.clear()
-    _counting_masks(monkeypatch, calls)
+    count_mask_calls(monkeypatch, calls)
     run_perception(scene, config, tmp_path)
     assert calls == [1, 3, 4, 5]  # frame 1's raw features were damaged; 0 and 2 are intact

@@ -13,7 +13,7 @@ from panrecon_jax.perception.precomputed import (read_frame_labels, write_frame_
 from panrecon_jax.perception.pixel_features import PixelFeatures
 from panrecon_jax.perception.stage import load_pca, load_perception, run_perception
 from panrecon_jax.workdir import read_image, write_png
-from perception_toy import toy_config, toy_scene
+from perception_toy import count_mask_calls, toy_config, toy_scene
 
 
 @pytest.fixture(scope="module")
@@ -58,27 +58,15 @@ def test_stored_pca_basis_reproduces_the_features(done_run):
 def test_rerun_resumes_after_a_kill(tmp_path, monkeypatch):
     config = toy_config()
     scene = toy_scene(config)
-    real = stage.make_mask_model
     calls = []
-
-    def counting(scene_, config_, fail_at=None):
-        model = real(scene_, config_)
-
-        def run(rgb, index, name):
-            if index == fail_at:
-                raise KeyboardInterrupt("killed")
-            calls.append(index)
-            return model(rgb, index, name)
-        return run
-
-    monkeypatch.setattr(stage, "make_mask_model", lambda s, c: counting(s, c, fail_at=3))
+    count_mask_calls(monkeypatch, calls, fail_at=3)
     with pytest.raises(KeyboardInterrupt):
         run_perception(scene, config, tmp_path)
     assert calls == [0, 1, 2] and not (tmp_path / "perception" / "done.json").exists()
     with pytest.raises(FileNotFoundError, match="not complete"):
         load_perception(tmp_path)
     calls.clear()
-    monkeypatch.setattr(stage, "make_mask_model", lambda s, c: counting(s, c))
+    count_mask_calls(monkeypatch, calls)
     run_perception(scene, config, tmp_path)
     assert calls == [3, 4, 5]
     calls.clear()
