@@ -162,9 +162,24 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
 
         r.log(f"  {holes:.1%} of depth pixels are holes: a z-buffer raster of the stage-1 mesh")
         cols, faces = visibility.columns(mesh.vertices), np.asarray(mesh.faces)
-        save_npy_frames(path, scene.num_frames, lambda i: visibility.mesh_depth(
-            cols, faces, scene.K[i], scene.c2w[i], (scene.height, scene.width)), np.float32)
-        return np.load(path, mmap_mode="r")
+        frame_depth = lambda i: visibility.mesh_depth(  # noqa: E731
+            cols, faces, scene.K[i], scene.c2w[i], (scene.height, scene.width))
+    else:
+        frame_depth = _traced_hole_depth(r, scene, depth, holes)
+    bar = tqdm(total=scene.num_frames, desc="hole depth", leave=False)
+
+    def read(i: int) -> np.ndarray:
+        bar.update()
+        return frame_depth(i)
+
+    save_npy_frames(path, scene.num_frames, read, np.float32)
+    bar.close()
+    return np.load(path, mmap_mode="r")
+
+
+def _traced_hole_depth(r, scene, depth, holes: float):
+    """fn(frame) -> float32 [H, W] m: the frame's depth with its holes sphere-traced on the
+    stage-1 field (the sky test first where association.sky_cells is set)."""
     from panrecon_jax.geometry.views import empty_space, fill_depth_holes
     from panrecon_jax.train import loop
 
@@ -177,16 +192,8 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
     if empty is not None:
         r.log(f"  sky test: {empty.near.mean():.2%} of {cells}^3 cells near the surface "
               f"({empty.num_queries} SDF queries); rays passing none are not traced")
-    bar = tqdm(total=scene.num_frames, desc="hole depth", leave=False)
-
-    def traced(i: int) -> np.ndarray:
-        bar.update()
-        return fill_depth_holes(params, r.norm, r.config.field, scene.K[i], scene.c2w[i],
-                                depth[i], empty=empty)
-
-    save_npy_frames(path, scene.num_frames, traced, np.float32)
-    bar.close()
-    return np.load(path, mmap_mode="r")
+    return lambda i: fill_depth_holes(params, r.norm, r.config.field, scene.K[i], scene.c2w[i],
+                                      depth[i], empty=empty)
 
 
 # ---- stage 2 ----------------------------------------------------------------------------
@@ -245,9 +252,6 @@ def run_export(r) -> None:
     r.log(f"  {len(summary['files'])} files -> {r.path('export')}")
 
 
-VERTEX_LABELS = ("field", "association")  # config.export.vertex_labels
-
-
 def _mesh_labels(r, vertices: np.ndarray, lab: dict, thing: np.ndarray) -> dict:
     """lab ('semantic', 'instance' int32 [V] from the field) as config.export.vertex_labels.
 
@@ -255,6 +259,8 @@ def _mesh_labels(r, vertices: np.ndarray, lab: dict, thing: np.ndarray) -> dict:
     nearest stage-1 vertex, the field's labels only where the association has no class
     (measured in experiments/mesh_label_gap.py); per-frame methods have no 3D labels.
     """
+    from panrecon_jax.validate import VERTEX_LABELS
+
     how = str(r.config.export.vertex_labels)
     if how not in VERTEX_LABELS:
         raise ValueError(f"config.export.vertex_labels: expected one of {VERTEX_LABELS}, "

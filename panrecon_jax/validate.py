@@ -35,6 +35,7 @@ EVAL_RENDERS = ("surface", "volume")  # stages.py: how test views are rendered
 SDF_INITS = ("sphere", "ground_plane")  # train/loop.py: sdf_init_plane
 STAGE2_INITS = ("stage1", "scratch")  # train/loop.py and stages.py
 HOLE_DEPTHS = ("field", "mesh")  # stages.py _fallback_depth
+VERTEX_LABELS = ("field", "association")  # stages.py _mesh_labels
 
 
 def _choices() -> dict[str, Sequence[str]]:
@@ -58,7 +59,7 @@ def _choices() -> dict[str, Sequence[str]]:
         "train.stage2_init": STAGE2_INITS,
         "association.method": METHODS, "association.clustering": CLUSTERINGS,
         "association.node_output": NODE_OUTPUTS,
-        "association.hole_depth": HOLE_DEPTHS,
+        "association.hole_depth": HOLE_DEPTHS, "export.vertex_labels": VERTEX_LABELS,
         "eval.protocol": tuple(PROTOCOLS), "eval.render": EVAL_RENDERS,
         "pipeline.stop_after": ("", *STAGES),
     }

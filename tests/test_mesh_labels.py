@@ -58,6 +58,17 @@ def test_per_frame_baselines_keep_the_field_labels_and_bad_values_name_the_key(t
         stages._mesh_labels(_run(tmp_path, "vertex"), VERTS, _field(), THING)
 
 
+def test_vertex_labels_is_validated_before_any_stage():
+    from panrecon_jax.config import load_config
+    from panrecon_jax.validate import config_problems
+
+    config = load_config("configs/smoke.py")
+    assert not [p for p in config_problems(config) if "vertex_labels" in p]
+    config.export.vertex_labels = "vertex"
+    problems = [p for p in config_problems(config) if "vertex_labels" in p]
+    assert problems and "association" in problems[0]
+
+
 def test_gap_scores_weights_and_instance_oracle():
     gap = load_experiment("mesh_label_gap")
     gt = np.array([1, 1, 1, 2, 2, 2])
