@@ -151,6 +151,10 @@ def config_problems(config) -> list[str]:
     if cells and (cells < 0 or block < 2 or block % 2 or cells % block):
         out.append(f"config.association.sky_cells={cells!r}: expected 0 (off) or a positive "
                    f"multiple of config.geometry.block={block!r} (even)")
+    share = config.association.class_vote_min_share
+    if not 0.0 <= share <= 1.0:
+        out.append(f"config.association.class_vote_min_share={share!r}: expected a share in "
+                   "[0, 1] (0 = the paper's vote, always)")
     if d.first_frame and d.source != "kitti360":
         out.append(f"config.data.first_frame={d.first_frame!r} selects a kitti360 segment; "
                    f"config.data.source={d.source!r} has no segments (set it to 0)")

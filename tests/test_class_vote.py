@@ -70,3 +70,14 @@ def test_bad_share_names_the_config_key():
     votes = np.zeros((2, 4))
     with pytest.raises(ValueError, match="class_vote_min_share"):
         matching.decisive_votes(votes, min_share=1.5)
+
+
+def test_bad_share_is_reported_before_any_stage():
+    from panrecon_jax.config import load_config
+    from panrecon_jax.validate import config_problems
+
+    config = load_config("configs/smoke.py")
+    assert not [p for p in config_problems(config) if "class_vote_min_share" in p]
+    config.association.class_vote_min_share = 1.5
+    problems = [p for p in config_problems(config) if "class_vote_min_share" in p]
+    assert problems and "[0, 1]" in problems[0]
