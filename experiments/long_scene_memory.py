@@ -1,4 +1,4 @@
-"""Peak RSS of the perception, association and batcher stages on a long (e.g. 5,000-frame) scene.
+"""Peak RSS of perception, association and stage-2 training on a long (e.g. 5,000-frame) scene.
 
 Run:  nice -n 19 python experiments/long_scene_memory.py --frames 5000 [--json]
       [--source ../shared/data/redkitchen-50] [--work /tmp/long_scene] [--keep] [--in-memory]
@@ -17,12 +17,12 @@ getrusage ru_maxrss: resident pages, memory-mapped file pages included):
   association  stages.run_association on a STAND-IN stage-1 mesh (the back-projected depth
                of a few source frames, grid-meshed; no field is trained), render fallback
                off (it traces the stage-1 field)
-  batcher      stage 2's training data, streamed: associated labels and the frames written
-               to memory-mapped .npy files (train/batcher.py stack_frames,
-               TrainData.from_scene(cache_dir=...)), features.npy memory-mapped, then
-               `--batches` batches drawn by sample_batch_host (the drawn pixels only)
-  in_memory    (--in-memory) the same data as loop.train holds it today: in memory, then
-               to_device (all frames as device arrays): what bounded memory avoids
+  train        stage 2's training as stages.run_stage2 runs it, for `--batches` steps:
+               the frames above train.device_frames_gib, so streamed to memory-mapped
+               .npy files (associated labels too), features.npy memory-mapped, and each
+               step's rays gathered on the host (batcher.sample_batch_host)
+  in_memory    (--in-memory) the same data in memory, then as device arrays (all frames):
+               what a short scene's training holds, and what bounded memory avoids
 
 Prints a table (or --json) of frames, seconds and peak RSS per stage; removes the work
 folder unless --keep.
@@ -50,7 +50,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-STAGES = ("perception", "association", "batcher")
+STAGES = ("perception", "association", "train")
 DEPTH_BAND_M = 0.4  # stand-in masks: connected regions of depth bands this wide
 MIN_REGION_PX = 1500  # stand-in masks: smaller regions get no mask
 
@@ -177,30 +177,29 @@ def run_stage(stage: str, work: Path, stride: int, batches: int) -> dict:
         save_mesh_ply(mesh, r.path("stage1", "mesh.ply"))
         extra["mesh_vertices"] = int(len(mesh.vertices))
         stages.run_association(r)
-    elif stage in ("batcher", "in_memory"):
+    elif stage in ("train", "in_memory"):
         from panrecon_jax.association.store import load_association
         from panrecon_jax.perception.stage import load_perception
-        from panrecon_jax.train.batcher import TrainData, sample_batch_host, stack_frames
+        from panrecon_jax.streaming import LazySequence
+        from panrecon_jax.train import loop
 
         scene = stages._train_scene(r)
         frames = load_association(r.dir).associated
         _, features = load_perception(r.dir, scene.names, lazy=True)
-        both = lambda f: np.stack([frames[f].semantic, frames[f].instance])
-        if stage == "batcher":
-            cache = r.path("stage2_cache")
-            labels = stack_frames(len(frames), both, np.uint16, cache / "labels.npy")
-            data = TrainData.from_scene(scene, cache_dir=cache).with_labels(
-                labels[:, 0], labels[:, 1], features)
-            t1 = time.perf_counter()
-            for step in range(batches):
-                key = jax.random.fold_in(jax.random.PRNGKey(0), step)
-                rays, _ = sample_batch_host(data, r.norm, key, int(r.config.train.batch_rays))
-                jax.block_until_ready(rays.origin)
-            extra["batch_ms"] = round(1000 * (time.perf_counter() - t1) / max(batches, 1), 1)
-        else:  # what loop.train holds today: the frames in memory, then as device arrays
-            labels = stack_frames(len(frames), both, np.uint16)
-            data = TrainData.from_scene(scene).with_labels(labels[:, 0], labels[:, 1],
-                                                           features)
+        labels = LazySequence(len(frames), lambda f: np.stack([frames[f].semantic,
+                                                               frames[f].instance]))
+        if stage == "train":  # stage 2 as stages.run_stage2 trains it, for `batches` steps
+            r.config.train.steps = batches
+            with stages._scratch_dir(r, ".frames_stage2_") as cache:
+                data = stages._train_data(r, scene, cache, labels, features)
+                t1 = time.perf_counter()
+                loop.train(r.config, 2, data, r.norm, r.path("stage2"), progress=False,
+                           log=lambda s: print(s, file=sys.stderr))
+                extra["step_s"] = round((time.perf_counter() - t1) / max(batches, 1), 2)
+                extra["frames_gib"] = round(data.frame_gib, 2)
+        else:  # the frames on the device, as training holds a short scene
+            r.config.train.device_frames_gib = float("inf")
+            data = stages._train_data(r, scene, r.path("unused"), labels, features)
             device = data.to_device(r.norm, thing_mask=r.classes.thing_mask())
             jax.block_until_ready(device.rgb)
         extra["train_frames"] = data.num_frames
@@ -221,7 +220,7 @@ def main() -> None:
     parser.add_argument("--work", default=None, help="work folder (default: /tmp/long_scene_"
                                                      "<frames>_<pid>)")
     parser.add_argument("--stride", type=int, default=1, help="association.pixel_stride")
-    parser.add_argument("--batches", type=int, default=5)
+    parser.add_argument("--batches", type=int, default=5, help="stage-2 training steps")
     parser.add_argument("--in-memory", action="store_true",
                         help="also measure today's in-memory training data + to_device")
     parser.add_argument("--keep", action="store_true", help="keep the work folder")

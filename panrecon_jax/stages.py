@@ -7,6 +7,7 @@ its package supports it: perception per frame, training from the last checkpoint
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import shutil
 import tempfile
@@ -24,6 +25,33 @@ def _train_scene(r):
 
 def _test_scene(r):
     return r.scene.select(r.split[1])
+
+
+@contextlib.contextmanager
+def _scratch_dir(r, prefix: str):
+    """A temporary folder in the workdir for a stage's large intermediate files, removed
+    after; a killed run's leftovers of the same prefix go first (the run holds the lock)."""
+    for stale in r.dir.glob(prefix + "*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix=prefix, dir=r.dir) as tmp:
+        yield Path(tmp)
+
+
+def _train_data(r, scene, cache: Path, labels=None, features=None):
+    """TrainData of scene's frames (+ stage 2's labels: a lazy sequence of [2, H, W]
+    semantic / instance maps): in memory, or, when they will stay on the host in training
+    (batcher.frames_on_host), streamed a frame at a time into memory-mapped files in cache."""
+    from panrecon_jax.train.batcher import TrainData, frames_gib, frames_on_host, stack_frames
+
+    gib = frames_gib(scene.num_frames, scene.height, scene.width, labels=labels is not None,
+                     features=features)
+    streamed = frames_on_host(r.config, gib)
+    data = TrainData.from_scene(scene, cache_dir=cache if streamed else None)
+    if labels is None:
+        return data
+    both = stack_frames(len(labels), labels.__getitem__, np.uint16,
+                        cache / "labels.npy" if streamed else None)
+    return data.with_labels(both[:, 0], both[:, 1], features)
 
 
 def _hole_share(depth) -> float:
@@ -89,10 +117,11 @@ def run_stage1(r) -> None:
     """Geometry and colour field from RGB-D alone, then its mesh (for the association)."""
     from panrecon_jax.geometry.mesh import save_mesh_ply
     from panrecon_jax.train import loop
-    from panrecon_jax.train.batcher import TrainData
 
-    data = TrainData.from_scene(_train_scene(r))
-    params = loop.train(r.config, 1, data, r.norm, r.path("stage1"))
+    with _scratch_dir(r, ".frames_stage1_") as cache:
+        data = _train_data(r, _train_scene(r), cache)
+        params = loop.train(r.config, 1, data, r.norm, r.path("stage1"))
+        del data
     mesh = _mesh_of(r, params)
     save_mesh_ply(mesh, r.path("stage1", "mesh.ply"))
     r.log(f"  stage-1 mesh: {len(mesh.vertices)} vertices -> {r.path('stage1', 'mesh.ply')}")
@@ -116,10 +145,8 @@ def run_association(r) -> None:
     depth = scene.depth  # read a frame at a time where the loader is lazy (LazyFrames)
     # the hole depth goes to a memory-mapped file a frame at a time (long scenes: no stack);
     # a killed run's leftover is removed (this run holds the workdir's lock)
-    for stale in r.dir.glob(".hole_depth_*"):
-        shutil.rmtree(stale, ignore_errors=True)
-    with tempfile.TemporaryDirectory(prefix=".hole_depth_", dir=r.dir) as tmp:
-        rendered = _fallback_depth(r, scene, depth, mesh, Path(tmp) / "hole_depth.npy")
+    with _scratch_dir(r, ".hole_depth_") as tmp:
+        rendered = _fallback_depth(r, scene, depth, mesh, tmp / "hole_depth.npy")
         result = associate(mesh, scene.K, scene.c2w, depth, labels, r.classes,
                            r.config.association, rendered_depth=rendered,
                            gt_boxes_of=_gt_boxes(r))
@@ -201,8 +228,8 @@ def run_stage2(r) -> None:
     """The panoptic field: geometry, colour, semantics (+ distilled features), instances."""
     from panrecon_jax.association.store import load_association
     from panrecon_jax.perception.stage import load_perception
+    from panrecon_jax.streaming import LazySequence
     from panrecon_jax.train import loop
-    from panrecon_jax.train.batcher import TrainData, stack_frames
 
     scene = _train_scene(r)
     assoc = load_association(r.dir)
@@ -213,12 +240,14 @@ def run_stage2(r) -> None:
                          f"(config.perception.features.pca_dim): set them equal")
     # thing pixels of dropped (unmatched) masks carry instance 0: the step puts no loss there
     frames = assoc.associated  # lazy: one frame's PNGs read at a time into the stack
-    both = stack_frames(len(frames), lambda f: np.stack([frames[f].semantic, frames[f].instance]),
-                        np.uint16)
-    data = TrainData.from_scene(scene).with_labels(both[:, 0], both[:, 1], features)
+    labels = LazySequence(len(frames), lambda f: np.stack([frames[f].semantic,
+                                                           frames[f].instance]))
     init = loop.load_params(r.config, 1, r.path("stage1")) \
         if r.config.train.stage2_init == "stage1" else None
-    loop.train(r.config, 2, data, r.norm, r.path("stage2"), init_params=init)
+    with _scratch_dir(r, ".frames_stage2_") as cache:
+        data = _train_data(r, scene, cache, labels, features)
+        loop.train(r.config, 2, data, r.norm, r.path("stage2"), init_params=init)
+        del data
 
 
 # ---- export -----------------------------------------------------------------------------

@@ -151,6 +151,9 @@ def config_problems(config) -> list[str]:
     if cells and (cells < 0 or block < 2 or block % 2 or cells % block):
         out.append(f"config.association.sky_cells={cells!r}: expected 0 (off) or a positive "
                    f"multiple of config.geometry.block={block!r} (even)")
+    if not config.train.device_frames_gib >= 0:
+        out.append(f"config.train.device_frames_gib={config.train.device_frames_gib!r}: expected "
+                   ">= 0 GiB (0 = training frames always on the host)")
     share = config.association.class_vote_min_share
     if not 0.0 <= share <= 1.0:
         out.append(f"config.association.class_vote_min_share={share!r}: expected a share in "

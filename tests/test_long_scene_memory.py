@@ -3,18 +3,20 @@ frames, and the host batcher that reads only the drawn pixels (same batch as on 
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import jax
 import numpy as np
 import pytest
 
 import assoc_scenes as sc
+from panrecon_jax import stages
 from panrecon_jax.association import associate, load_association, save_association
 from panrecon_jax.config import load_config
 from panrecon_jax.data.scene import SceneNorm
 from panrecon_jax.streaming import LazySequence
 from panrecon_jax.perception.stage import load_perception, run_perception
-from panrecon_jax.train.batcher import (TrainData, sample_batch, sample_batch_host,
-                                        stack_frames)
+from panrecon_jax.train.batcher import sample_batch, sample_batch_host
 from perception_toy import CONFIGS, toy_config, toy_scene
 
 
@@ -78,13 +80,17 @@ def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
     ins = rng.integers(0, 3, (n, h, w)).astype(np.uint16)
     feats = rng.normal(size=(n, 9, 12, 8)).astype(np.float16)
     np.save(tmp_path / "features.npy", feats)
-    in_memory = TrainData.from_scene(scene).with_labels(sem, ins, feats)
-    mapped = TrainData.from_scene(scene, cache_dir=tmp_path / "cache")
-    both = stack_frames(n, lambda f: np.stack([sem[f], ins[f]]), np.uint16,
-                        tmp_path / "cache" / "labels.npy")
-    mapped = mapped.with_labels(both[:, 0], both[:, 1],
+    labels = LazySequence(n, lambda f: np.stack([sem[f], ins[f]]))
+    # stage 2's training data as stages.py builds it: in memory, or streamed to the host
+    in_memory = stages._train_data(SimpleNamespace(config=config), scene, tmp_path / "unused",
+                                   labels, feats)
+    host_config = toy_config({"train.device_frames_gib": 0.0})
+    mapped = stages._train_data(SimpleNamespace(config=host_config), scene,
+                                tmp_path / "cache", labels,
                                 np.load(tmp_path / "features.npy", mmap_mode="r"))
-    assert isinstance(mapped.rgb, np.memmap) and isinstance(mapped.depth, np.memmap)
+    assert not isinstance(in_memory.rgb, np.memmap) and not (tmp_path / "unused").exists()
+    for name in ("rgb", "depth", "semantic", "instance", "features"):
+        assert isinstance(getattr(mapped, name), np.memmap), name
     for name in ("rgb", "depth", "semantic", "instance", "features"):
         np.testing.assert_array_equal(np.asarray(getattr(mapped, name)),
                                       getattr(in_memory, name))

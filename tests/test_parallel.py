@@ -1,4 +1,5 @@
-"""Data-parallel training (train.devices): two forced CPU devices give one device's losses."""
+"""Data-parallel training (train.devices): two forced CPU devices give one device's losses,
+with the frames on the devices or kept on the host."""
 
 import json
 import os
@@ -21,17 +22,19 @@ from panrecon_jax.train import loop
 from panrecon_jax.train.batcher import TrainData
 
 out = {"devices": len(jax.devices())}
-for n in (1, 2):
+# "2h": two devices with the frames kept on the host (batches gathered there)
+for name, n, gib in (("1", 1, 2.0), ("2", 2, 2.0), ("2h", 2, 0.0)):
     config = load_config("configs/smoke.py", {"train.devices": n, "train.log_every": 5,
                                               "train.ckpt_every": 1000,
-                                              "train.ckpt_every_s": 0.0})  # no timed records
+                                              "train.ckpt_every_s": 0.0,  # no timed records
+                                              "train.device_frames_gib": gib})
     scene = load_scene(config)
     norm = scene.normalization()
-    workdir = sys.argv[1] + f"/d{n}"
+    workdir = sys.argv[1] + f"/d{name}"
     params = loop.train(config, 1, TrainData.from_scene(scene), norm, workdir, until_step=20,
                         progress=False)
     losses = [json.loads(l)["loss"] for l in open(workdir + "/metrics.jsonl")]
-    out[n] = {"losses": losses, "sharding": str(jax.tree.leaves(params)[0].sharding),
+    out[name] = {"losses": losses, "sharding": str(jax.tree.leaves(params)[0].sharding),
               "params": [float(np.asarray(x, np.float64).sum()) for x in jax.tree.leaves(params)]}
 print("@@" + json.dumps(out))
 """
@@ -46,13 +49,14 @@ def test_two_devices_give_the_losses_of_one_after_20_steps(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(next(l for l in proc.stdout.splitlines() if l.startswith("@@"))[2:])
     assert out["devices"] == 2
-    one, two = out["1"], out["2"]
-    assert len(one["losses"]) == len(two["losses"]) == 4  # steps 5, 10, 15, 20
-    for a, b in zip(one["losses"], two["losses"]):
-        assert b == pytest.approx(a, rel=1e-4, abs=1e-6)
-    for a, b in zip(one["params"], two["params"]):
-        assert b == pytest.approx(a, rel=1e-3, abs=1e-3)
-    assert "rays" in two["sharding"] or "NamedSharding" in two["sharding"]
+    one = out["1"]
+    for two in (out["2"], out["2h"]):
+        assert len(one["losses"]) == len(two["losses"]) == 4  # steps 5, 10, 15, 20
+        for a, b in zip(one["losses"], two["losses"]):
+            assert b == pytest.approx(a, rel=1e-4, abs=1e-6)
+        for a, b in zip(one["params"], two["params"]):
+            assert b == pytest.approx(a, rel=1e-3, abs=1e-3)
+        assert "rays" in two["sharding"] or "NamedSharding" in two["sharding"]
 
 
 def test_devices_beyond_the_machine_and_uneven_batches_are_refused():

@@ -12,7 +12,7 @@ import pytest
 
 from panrecon_jax import pipeline, workdir
 from panrecon_jax.config import load_config
-from panrecon_jax.train import loop
+from panrecon_jax.train import loop, step as step_mod
 from panrecon_jax.train.batcher import sample_batch
 from tests.conftest import REPO, load_experiment
 from tests.test_train import box_room, fresh_state, make_config
@@ -67,7 +67,7 @@ def test_batches_are_a_pure_function_of_seed_and_step(config, room, whole):
     dev = data.to_device(norm)
     restored = loop.load_checkpoint(whole[0], fresh_state(config))
     fresh = fresh_state(config)
-    key_of = lambda state, step: jax.random.fold_in(state.key, step)  # as step.py's step
+    key_of = lambda state, step: step_mod.host_batch_key(state.key, step)  # as the step draws
     a, ta = sample_batch(dev, key_of(restored, 5), 64)
     b, tb = sample_batch(dev, key_of(fresh, 5), 64)
     c, _ = sample_batch(dev, key_of(fresh, 6), 64)
@@ -75,6 +75,45 @@ def test_batches_are_a_pure_function_of_seed_and_step(config, room, whole):
     np.testing.assert_array_equal(a.direction, b.direction)
     np.testing.assert_array_equal(ta["rgb"], tb["rgb"])
     assert not np.array_equal(a.direction, c.direction)
+
+
+HOST = {"train.device_frames_gib": 0.0}  # the frames stay on the host: batches gathered there
+
+
+def _host_config(**extra):
+    return make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
+                          "train.ckpt_every_s": 0.0, **HOST, **extra})
+
+
+def test_frames_kept_on_the_host_train_like_frames_on_the_device(config, room, whole, tmp_path):
+    """Host-gathered batches are the rays the in-step sampler draws: same losses, same state."""
+    lines = []
+    loop.train(_host_config(), 1, *room, tmp_path, progress=False, log=lines.append)
+    assert any("stay on the host" in line for line in lines)
+    host = workdir.read_jsonl(tmp_path / "metrics.jsonl")
+    dev = workdir.read_jsonl(whole[0] / "metrics.jsonl")
+    assert [r["step"] for r in host] == [r["step"] for r in dev]
+    for a, b in zip(host, dev):
+        for k in ("loss", "depth", "color", "sdf_near", "eikonal"):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=f"step {a['step']} {k}")
+    template = fresh_state(config)
+    a = loop.load_checkpoint(tmp_path, template)
+    b = loop.load_checkpoint(whole[0], fresh_state(config))
+    # the two programs fuse differently (float order); other rays would move Adam's
+    # normalised steps by ~lr = 1e-2, a thousand times this tolerance
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5)
+
+
+def test_a_killed_run_on_host_frames_resumes_to_the_same_bytes(room, tmp_path):
+    """The host batcher keeps no position of its own: a resumed run draws the same rays."""
+    whole_dir, killed_dir = tmp_path / "whole", tmp_path / "killed"
+    loop.train(_host_config(), 1, *room, whole_dir, progress=False)
+    with pytest.raises(loop.NonFiniteLoss):
+        loop.train(_host_config(**{"train.debug_nan_at_step": 6}), 1, *room, killed_dir,
+                   progress=False)
+    loop.train(_host_config(), 1, *room, killed_dir, progress=False)
+    assert _final_bytes(killed_dir) == _final_bytes(whole_dir)
 
 
 def test_ckpt_every_s_checkpoints_between_step_checkpoints(room, tmp_path):

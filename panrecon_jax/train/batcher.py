@@ -1,10 +1,12 @@
-"""Training frames kept on device and a ray batcher that samples them inside the jitted step.
+"""Training frames and the ray batcher: on the device inside the jitted step, or on the host.
 
 `TrainData` holds host arrays of the training frames (built from a Scene, plus stage 2's
 labels and features); `to_device` turns it into `DeviceData`, a pytree of compact device
 arrays (uint8 rgb, float32 depth, uint16 labels, float16 features). `sample_batch` draws the
 configured number of rays uniformly over all pixels of all frames with a jax key, so no
-host transfer happens per step and every batch has the same shape.
+host transfer happens per step and every batch has the same shape. Frames larger than
+config.train.device_frames_gib stay on the host instead (memory-mapped for long scenes) and
+`sample_batch_host` gathers the same batch for the same key there (frames_on_host).
 """
 
 from __future__ import annotations
@@ -127,6 +129,12 @@ class TrainData:
     def has_labels(self) -> bool:
         return self.semantic is not None and self.instance is not None
 
+    @property
+    def frame_gib(self) -> float:
+        """GiB the per-pixel arrays (rgb, depth, labels, features) take as device arrays."""
+        arrays = (self.rgb, self.depth, self.semantic, self.instance, self.features)
+        return sum(a.nbytes for a in arrays if a is not None) / 2**30
+
     def to_device(self, norm, *, thing_mask: np.ndarray | None = None,
                   num_instances: int | None = None) -> "DeviceData":
         """Device arrays for the step; thing_mask bool [C + 1] (ClassRegistry.thing_mask()).
@@ -162,6 +170,21 @@ class TrainData:
             is_thing=None if thing_mask is None else np.asarray(thing_mask))
 
 
+def frames_gib(n: int, height: int, width: int, *, labels: bool = False,
+               features: np.ndarray | None = None) -> float:
+    """TrainData.frame_gib of n frames of height x width before reading them (uint8 rgb,
+    float32 depth, uint16 semantic + instance with labels, features as stored)."""
+    per_pixel = 3 + 4 + (4 if labels else 0)
+    return (n * height * width * per_pixel
+            + (0 if features is None else features.size * 2)) / 2**30  # float16 features
+
+
+def frames_on_host(config, gib: float) -> bool:
+    """Whether training frames of `gib` GiB stay on the host, each step's rays gathered there
+    (config.train.device_frames_gib; a multi-host run always places them on its devices)."""
+    return not bool(config.train.distributed) and gib > float(config.train.device_frames_gib)
+
+
 class DeviceData(NamedTuple):
     """The training frames as device arrays (a pytree argument of the step).
 
@@ -180,6 +203,11 @@ class DeviceData(NamedTuple):
     instance: jax.Array | None = None  # uint16 [N, H, W]
     features: jax.Array | None = None  # float16 [N, h, w, D]
     is_thing: jax.Array | None = None  # bool [C + 1]
+
+    def without_frames(self) -> "DeviceData":
+        """Only what a step given a host-gathered batch reads (center, scale, is_thing)."""
+        return self._replace(rgb=None, depth=None, K=None, c2w=None, semantic=None,
+                             instance=None, features=None)
 
 
 def _feature_corners(u: jax.Array, v: jax.Array, h: int, w: int, height: int, width: int):

@@ -7,8 +7,9 @@ each kept file's sha256. Both are written atomically; the newest KEEP checkpoint
 Running again on the same workdir resumes from the newest intact checkpoint (a damaged one,
 by its sha256 or its msgpack, is moved aside with a log line and the one before is used; none
 left: the stage starts over) and ends bit-identical to an uninterrupted run: the step's RNG,
-hence its ray batch (batcher.sample_batch), is fold_in(PRNGKey(seed), step) and the
-schedules run on the step, so the state is the whole position of the run. Metrics are pulled
+hence its ray batch (batcher.sample_batch, or sample_batch_host for frames kept on the host,
+the same rays), is fold_in(PRNGKey(seed), step) and the schedules run on the step, so the
+state is the whole position of the run. Metrics are pulled
 to the host every log_every steps and before every checkpoint, so a checkpoint is never of a
 non-finite state; a non-finite loss stops the run naming the step and the last checkpoint.
 With config.train.distributed (train/distributed.py) every process trains and process 0 alone
@@ -34,9 +35,9 @@ from panrecon_jax import workdir as wd
 from panrecon_jax.config import class_registry
 from panrecon_jax.field.model import add_label_branches, has_labels, init_field
 from panrecon_jax.train import distributed, parallel
-from panrecon_jax.train.batcher import TrainData
+from panrecon_jax.train.batcher import TrainData, frames_on_host, sample_batch_host
 from panrecon_jax.train.state import TrainState, init_state
-from panrecon_jax.train.step import make_train_step, optimizer_for, total_steps
+from panrecon_jax.train.step import host_batch_key, make_train_step, optimizer_for, total_steps
 
 CKPT_DIR = "ckpt"
 META = "ckpt/meta.json"
@@ -291,7 +292,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                                               ground_plane=plane), optimizer, int(config.seed))
     # several devices: the state on all of them, the frames too (or split over the processes
     # when distributed); the step splits the rays
-    state, device_data = parallel.place(config, state, host_data,
+    # long scenes: the frames stay on the host and each step's rays are gathered there
+    on_host = frames_on_host(config, data.frame_gib)
+    state, device_data = parallel.place(config, state,
+                                        host_data.without_frames() if on_host else host_data,
                                         parallel.ray_mesh(parallel.num_devices(config)))
     start = int(state.step)
     if start >= end:
@@ -302,6 +306,12 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     ckpt_every_s = float(config.train.ckpt_every_s)
     nan_at = int(config.train.debug_nan_at_step)
     batch = int(config.train.batch_rays)
+    if on_host:
+        log(f"  stage {stage}: {data.frame_gib:.2f} GiB of training frames stay on the host "
+            f"(config.train.device_frames_gib={config.train.device_frames_gib}); each step's "
+            "rays are gathered there")
+    # a host copy: the state, its key included, is donated to each step
+    base_key = jax.device_get(state.key) if on_host else None
     metrics_path = workdir_stage / "metrics.jsonl"
     if primary:
         _drop_records_after(metrics_path, start)  # steps a killed run logged past its checkpoint
@@ -313,7 +323,9 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
         for step in range(start + 1, end + 1):
             if step == nan_at:  # testing hook: the loss of this step is NaN
                 state = state._replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
-            state, metrics = step_fn(state, device_data)
+            rays = (sample_batch_host(data, norm, host_batch_key(base_key, step - 1), batch)
+                    if on_host else None)  # the rays the step would draw at state.step
+            state, metrics = step_fn(state, device_data, rays)
             window.append(metrics)
             if step == start + 1:  # the first call compiles: keep it out of rays/s
                 jax.block_until_ready(metrics)

@@ -41,7 +41,8 @@ from panrecon_jax.train.state import TrainState, make_optimizer
 
 TRACES: collections.Counter = collections.Counter()  # traces of the step body, per stage
 # train keys that only the loop reads (cadence, testing hook): changing them reuses the step
-LOOP_ONLY_KEYS = ("log_every", "ckpt_every", "ckpt_every_s", "debug_nan_at_step")
+LOOP_ONLY_KEYS = ("log_every", "ckpt_every", "ckpt_every_s", "debug_nan_at_step",
+                  "device_frames_gib")
 LOSS_KEYS = ("depth", "sdf_near", "sdf_far", "eikonal", "color", "semantic", "instance",
              "feature")
 
@@ -163,9 +164,27 @@ def _instance_term(out: dict, tgt: dict, data: DeviceData, spec: StepSpec) -> ja
     return losses.cross_entropy(probs=out["instance"], labels=inst, mask=inst_mask)
 
 
-def _loss_terms(params: dict, data: DeviceData, key: jax.Array, spec: StepSpec) -> dict:
-    k_batch, k_render, k_eik = jax.random.split(key, 3)
-    rays, tgt = sample_batch(data, k_batch, spec.batch_rays)
+def step_keys(base_key: jax.Array, step) -> jax.Array:
+    """The keys [3] (batch, render, eikonal) of the step that starts at state.step = step."""
+    return jax.random.split(jax.random.fold_in(base_key, step), 3)
+
+
+def host_batch_key(base_key: jax.Array, step: int) -> jax.Array:
+    """The batch key step `step` draws with: for batches gathered on the host
+    (batcher.sample_batch_host), so they are the rays the in-step sampler would draw."""
+    return _batch_key_jit(base_key, step)
+
+
+@jax.jit
+def _batch_key_jit(base_key, step):
+    return step_keys(base_key, step)[0]
+
+
+def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
+                batch: tuple | None = None) -> dict:
+    k_batch, k_render, k_eik = keys  # step_keys
+    # batch: (rays, targets) gathered on the host for k_batch, or drawn here from data's frames
+    rays, tgt = sample_batch(data, k_batch, spec.batch_rays) if batch is None else batch
     rays, tgt = parallel.shard_rays((rays, tgt), parallel.ray_mesh(spec.devices))
     labels = spec.stage == 2
     out = render_rays(params, rays, k_render, spec.field, labels=labels, train=True)
@@ -213,12 +232,12 @@ def _build(spec: StepSpec):
     optimizer = _optimizer(spec)
     weights = dict(spec.weights)
 
-    def step(state: TrainState, data: DeviceData):
+    def step(state: TrainState, data: DeviceData, batch: tuple | None = None):
         TRACES[spec.stage] += 1  # runs only while tracing
-        key = jax.random.fold_in(state.key, state.step)
+        keys = step_keys(state.key, state.step)
 
         def loss_fn(params):
-            terms = _loss_terms(params, data, key, spec)
+            terms = _loss_terms(params, data, keys, spec, batch)
             total = sum(weights[k] * v for k, v in terms.items())
             return total, terms
 
@@ -232,7 +251,11 @@ def _build(spec: StepSpec):
 
 
 def make_train_step(config, *, stage: int):
-    """The jitted step(state, data: DeviceData) -> (state, metrics) for `stage` (1 or 2).
+    """The jitted step(state, data: DeviceData[, batch]) -> (state, metrics) for `stage`.
+
+    batch: (rays, targets) of batcher.sample_batch_host for host_batch_key(state.key,
+    state.step), for frames kept on the host; data then needs only center, scale and
+    is_thing (DeviceData.without_frames). Without it the step draws its rays from data.
 
     The state argument is DONATED (do not reuse it after the call). metrics: dict of float32
     [] device arrays (loss, each weighted term's raw value, inv_s). Built once per distinct
