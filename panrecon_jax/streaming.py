@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import mmap
 import os
-from collections.abc import Sequence
-from pathlib import Path
+from collections.abc import Iterator, Sequence
 from typing import Callable, Generic, TypeVar
 
 import numpy as np
@@ -54,26 +53,38 @@ class LazySequence(Sequence, Generic[T]):
         return LazySequence(self._length, lambda i: fn(self[i]))
 
 
+def checked_frames(n: int, read: Callable[[int], np.ndarray], dtype,
+                   what: str) -> Iterator[np.ndarray]:
+    """read(0), ..., read(n - 1) as `dtype`, one at a time, each checked to have frame 0's
+    shape; `what` names the source in the errors."""
+    if n < 1:
+        raise ValueError(f"{what}: no frames")
+    first = np.asarray(read(0), dtype)
+    yield first
+    for k in range(1, n):
+        frame = np.asarray(read(k), dtype)
+        if frame.shape != first.shape:
+            raise ValueError(f"{what}: frame {k} has shape {frame.shape}, frame 0 "
+                             f"{first.shape}")
+        yield frame
+
+
 def save_npy_frames(path: str | os.PathLike, n: int, read: Callable[[int], np.ndarray],
                     dtype) -> tuple[int, ...]:
     """Write read(0..n-1) (equal shapes) as one .npy array [n, ...] of `dtype`, a frame at a
     time and atomically (workdir.atomic_path); returns its shape."""
     from panrecon_jax.workdir import atomic_path
 
-    if n < 1:
-        raise ValueError(f"{path}: no frames to write")
     dtype = np.dtype(dtype)
-    first = np.asarray(read(0), dtype)
+    frames = checked_frames(n, read, dtype, str(path))
+    first = next(frames)
     shape = (int(n), *first.shape)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(dtype),
                                                      "fortran_order": False, "shape": shape})
-            for k in range(n):
-                frame = first if k == 0 else np.asarray(read(k), dtype)
-                if frame.shape != first.shape:
-                    raise ValueError(f"{path}: frame {k} has shape {frame.shape}, frame 0 "
-                                     f"{first.shape}")
+            f.write(np.ascontiguousarray(first).tobytes())
+            for frame in frames:
                 f.write(np.ascontiguousarray(frame).tobytes())
     return shape
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from panrecon_jax.field.rays import Rays, camera_rays
-from panrecon_jax.streaming import release_pages, save_npy_frames
+from panrecon_jax.streaming import checked_frames, release_pages, save_npy_frames
 
 
 def clean_depth(depth) -> np.ndarray:
@@ -38,16 +38,11 @@ def stack_frames(n: int, read: Callable[[int], np.ndarray], dtype,
     if path is not None:
         save_npy_frames(path, n, read, dtype)
         return np.load(path, mmap_mode="r")
-    if n < 1:
-        raise ValueError("stack_frames: no frames")
-    first = np.asarray(read(0), dtype)
+    frames = checked_frames(n, read, dtype, "stack_frames")
+    first = next(frames)
     out = np.empty((n, *first.shape), dtype)
     out[0] = first
-    for k in range(1, n):
-        frame = np.asarray(read(k), dtype)
-        if frame.shape != first.shape:
-            raise ValueError(f"stack_frames: frame {k} has shape {frame.shape}, frame 0 "
-                             f"{first.shape}")
+    for k, frame in enumerate(frames, start=1):
         out[k] = frame
     return out
 
