@@ -1,13 +1,23 @@
-"""The project's benchmarks in one JSON object: train step, meshing, association.
+"""The project's speed benchmarks in one JSON object, as ratios to the machine's calibration step.
 
-  python experiments/benchmark.py --json                 # everything (~5-10 min on 2 cores)
+  python experiments/benchmark.py --json                 # calibration, field, geometry, association
+  python experiments/benchmark.py --json --run           # + the whole default run, per stage
   python experiments/benchmark.py --json --only=field    # field | geometry | association
 
-Each section runs in its own process (clean compile caches and an honest peak RSS). Field
-keys (train_samples_per_s, train_rays_per_s, compile_s, matmul_gflops, flops_ratio,
-peak_rss_mib, reference{...}) and geometry keys (mesh_extract_s_256, ...) are top level;
-the association benchmark (300k vertices, 300 frames at 640x480) is under "association".
-Ratios measured within one run are what to compare across machines.
+Machines differ (a 2-vCPU Xeon ran the same step 3-4x slower than a 2-core Zen 4), so the
+targets are ratios to the straightforward JAX step of the reference configuration
+(`../shared/bench/straightforward_step.py`, or --calibration PATH), measured in this run:
+once before the sections and once after, so drift on a shared machine shows. Every
+section runs in its own process (clean compile caches, its own peak RSS) under the system
+allocator unless --allocator fast (tcmalloc where installed: a user's machine may lack it).
+
+Keys: machine {cpu, cores, python, jax}, allocator, calibration {step_s (the mean of the
+runs), runs [...]}, ratios {reference_step, default_step: calibration step_s / the step's
+step_s; run_in_calibration_steps: the whole run's seconds / calibration step_s}; the field
+keys (train_samples_per_s, step_s, compile_s, matmul_gflops, flops_ratio, peak_rss_mib,
+reference{...}) and geometry keys (mesh_extract_s_256, ...) top level; "association" (300k
+vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}.
+Without the calibration script the ratios are null and the JSON says why.
 """
 
 import argparse
@@ -15,12 +25,16 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
+sys.path[:0] = [str(HERE), str(HERE.parent)]  # machine_info; panrecon_jax
 
+from machine_info import machine  # noqa: E402
 from panrecon_jax.allocator import fast_malloc_library  # noqa: E402
+
+CALIBRATION = HERE.parents[1] / "shared" / "bench" / "straightforward_step.py"
 SECTIONS = {
     "field": ("bench_field", "run_field_benchmarks", {}),
     "geometry": ("bench_geometry", "run_geometry_benchmarks", {"resolutions": (256,)}),
@@ -28,24 +42,68 @@ SECTIONS = {
 }
 
 
-def run_section(name: str) -> dict:
+def section_env(allocator: str) -> dict:
+    """The environment of a measured process: the system allocator, or tcmalloc if asked
+    and installed (PANRECON_SYSTEM_MALLOC stops the scripts re-executing under it)."""
+    env = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
+    env["PANRECON_SYSTEM_MALLOC"] = "1"
+    lib = fast_malloc_library()
+    if allocator == "fast" and lib:
+        env["LD_PRELOAD"] = lib
+    return env
+
+
+def run_section(name: str, env: dict) -> dict:
     """Run one section's function in a fresh interpreter and parse its JSON."""
     module, fn, kwargs = SECTIONS[name]
     code = (f"import json, sys; sys.path[:0] = [{str(HERE)!r}, {str(HERE.parent)!r}]\n"
             f"from {module} import {fn}\n"
             f"print('@@JSON@@' + json.dumps({fn}(**{kwargs!r})))")
-    env = dict(os.environ)
-    lib = fast_malloc_library()
-    if lib and "LD_PRELOAD" not in env:
-        env["LD_PRELOAD"] = lib  # 1.4-1.5x on the step where present; correct without
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           cwd=HERE.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("@@JSON@@")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"benchmark section {name!r} failed (exit {proc.returncode}):\n"
                            f"{proc.stderr[-3000:]}")
-    out = json.loads(lines[-1][len("@@JSON@@"):])
-    out.setdefault("allocator", env.get("LD_PRELOAD", "system malloc"))
+    return json.loads(lines[-1][len("@@JSON@@"):])
+
+
+def run_calibration(script: Path, env: dict) -> dict:
+    """The calibration step's JSON line ({"step_s", "samples_per_s", ...})."""
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          env=env, cwd=script.parent)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"calibration {script} failed (exit {proc.returncode}):\n"
+                           f"{proc.stderr[-3000:]}")
+    return json.loads(lines[-1])
+
+
+def run_default(env: dict, workdir: Path, overrides: list[str]) -> dict:
+    """Seconds of the whole default run (experiments/reconstruct.py, all stages) per stage."""
+    cmd = [sys.executable, str(HERE / "reconstruct.py"), f"--workdir={workdir}", *overrides]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=HERE.parent)
+    timings = workdir / "eval" / "timings.json"
+    if proc.returncode != 0 or not timings.is_file():
+        raise RuntimeError(f"the default run failed (exit {proc.returncode}):\n"
+                           f"{proc.stderr[-3000:]}")
+    stages = json.loads(timings.read_text())
+    return {"total_s": stages.pop("total"), "stages": stages, "workdir": str(workdir),
+            "overrides": overrides}
+
+
+def ratios(result: dict) -> dict:
+    """Calibration step_s over each measured step's (and the run's) seconds."""
+    cal = result.get("calibration", {}).get("step_s")
+    out = {"reference_step": None, "default_step": None, "run_in_calibration_steps": None}
+    if not cal:
+        return out
+    if "reference" in result:
+        out["reference_step"] = cal / result["reference"]["step_s"]
+    if "step_s" in result:
+        out["default_step"] = cal / result["step_s"]
+    if "run" in result:
+        out["run_in_calibration_steps"] = result["run"]["total_s"] / cal
     return out
 
 
@@ -54,21 +112,58 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="print one JSON object only")
     ap.add_argument("--only", default="field,geometry,association",
                     help="comma-separated sections: " + ", ".join(SECTIONS))
+    ap.add_argument("--run", action="store_true",
+                    help="also time the whole default run (experiments/reconstruct.py)")
+    ap.add_argument("--run-workdir", default=None,
+                    help="the run's workdir (default: a new temporary folder, removed after)")
+    ap.add_argument("--allocator", default="system", choices=("system", "fast"))
+    ap.add_argument("--calibration", default=str(CALIBRATION),
+                    help="the straightforward step script (JSON line with step_s)")
+    ap.add_argument("overrides", nargs="*", help="--config.key=value for the default run "
+                    "(after --)")
     a = ap.parse_args()
     names = [s.strip() for s in a.only.split(",") if s.strip()]
     bad = [s for s in names if s not in SECTIONS]
     if bad:
         ap.error(f"unknown sections {bad}; choose from {list(SECTIONS)}")
-    result: dict = {}
+    say = (lambda m: None) if a.json else (lambda m: print(m, file=sys.stderr, flush=True))
+    env = section_env(a.allocator)
+    import jax
+
+    result: dict = {"machine": {**machine(), "jax": jax.__version__},
+                    "allocator": env.get("LD_PRELOAD", "system malloc")}
+    script = Path(a.calibration)
+    runs = []
+
+    def calibrate():
+        if script.is_file():
+            say(f"calibration step ({script}) ...")
+            runs.append(run_calibration(script, env))
+
+    calibrate()
     for name in names:
-        if not a.json:
-            print(f"running {name} ...", file=sys.stderr)
-        section = run_section(name)
+        say(f"running {name} ...")
+        section = run_section(name, env)
         if name == "association":
             result["association"] = section
         else:
-            clash = set(section) & set(result) - {"allocator", "backend"}
+            clash = set(section) & set(result)
             result.update({(f"{name}_{k}" if k in clash else k): v for k, v in section.items()})
+    if a.run:
+        say("the whole default run ...")
+        if a.run_workdir:
+            result["run"] = run_default(env, Path(a.run_workdir), a.overrides)
+        else:
+            with tempfile.TemporaryDirectory(prefix="panrecon_bench_run_") as tmp:
+                result["run"] = run_default(env, Path(tmp), a.overrides)
+    calibrate()
+    if runs:
+        step_s = sum(r["step_s"] for r in runs) / len(runs)
+        result["calibration"] = {"script": str(script), "step_s": step_s, "runs": runs}
+    else:
+        result["calibration"] = {"script": str(script), "step_s": None,
+                                 "note": f"{script} not found: no ratios (pass --calibration)"}
+    result["ratios"] = ratios(result)
     print(json.dumps(result, indent=None if a.json else 2))
 
 

@@ -19,17 +19,17 @@ Seeds 0, 1, 2 are the development set; other seeds are held out (README, "Benchm
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
+sys.path[:0] = [str(HERE), str(HERE.parent)]  # machine_info; panrecon_jax
 
 import numpy as np  # noqa: E402
+
+from machine_info import machine  # noqa: E402
 
 SCENES = {"room": "configs/synthetic_room.py", "street": "configs/synthetic_street.py"}
 WORLDS = {
@@ -53,19 +53,6 @@ ROWS = (
     ("input_corrected_pq", "input: associated labels PQ (per frame)", "%"),
     *((f"time_{s}", f"time {s}", "s") for s in (*STAGES, "total")),
 )
-
-
-def machine() -> dict:
-    """CPU model and core count, for the timings."""
-    model = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version()}
 
 
 def run_one(scene: str, seed: int, world: str, root: Path, extra: list[str]) -> Path:

@@ -1,0 +1,53 @@
+"""experiments/benchmark.py: the calibration step is run and its ratios are computed in the
+same run, under the system allocator unless asked otherwise (no timing is asserted)."""
+
+import json
+import sys
+
+import pytest
+
+from tests.conftest import load_experiment
+
+bench = load_experiment("benchmark")
+
+
+def test_ratios_are_the_calibration_step_over_each_measured_time():
+    result = {"calibration": {"step_s": 6.0}, "step_s": 1.5, "reference": {"step_s": 2.0},
+              "run": {"total_s": 600.0}}
+    assert bench.ratios(result) == {"reference_step": 3.0, "default_step": 4.0,
+                                    "run_in_calibration_steps": 100.0}
+    assert bench.ratios({"calibration": {"step_s": None}, "step_s": 1.0}) == {
+        "reference_step": None, "default_step": None, "run_in_calibration_steps": None}
+
+
+def test_sections_run_under_the_system_allocator_unless_fast_is_asked(monkeypatch):
+    monkeypatch.setenv("LD_PRELOAD", "/some/lib.so")
+    env = bench.section_env("system")
+    assert "LD_PRELOAD" not in env and env["PANRECON_SYSTEM_MALLOC"] == "1"
+    monkeypatch.setattr(bench, "fast_malloc_library", lambda: "/opt/libtcmalloc.so")
+    assert bench.section_env("fast")["LD_PRELOAD"] == "/opt/libtcmalloc.so"
+
+
+def test_the_calibration_script_is_run_and_its_json_line_parsed(tmp_path):
+    script = tmp_path / "step.py"
+    script.write_text("import os, json\nprint('compiling')\n"
+                      "print(json.dumps({'step_s': 2.5, 'malloc': os.environ.get("
+                      "'PANRECON_SYSTEM_MALLOC')}))\n")
+    out = bench.run_calibration(script, bench.section_env("system"))
+    assert out == {"step_s": 2.5, "malloc": "1"}
+    script.write_text("import sys; sys.exit('no jax here')\n")
+    with pytest.raises(RuntimeError, match="no jax here"):
+        bench.run_calibration(script, {})
+
+
+def test_main_without_the_calibration_script_says_why_and_gives_no_ratios(tmp_path, monkeypatch,
+                                                                          capsys):
+    monkeypatch.setattr(bench, "run_section", lambda name, env: {"step_s": 1.0,
+                                                                 "reference": {"step_s": 2.0}})
+    monkeypatch.setattr(sys, "argv", ["benchmark.py", "--json", "--only=field",
+                                      f"--calibration={tmp_path / 'missing.py'}"])
+    bench.main()
+    out = json.loads(capsys.readouterr().out)
+    assert out["calibration"]["step_s"] is None and "not found" in out["calibration"]["note"]
+    assert out["ratios"]["reference_step"] is None
+    assert out["machine"]["cores"] >= 1 and "cpu" in out["machine"]
