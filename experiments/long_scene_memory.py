@@ -180,6 +180,7 @@ def run_stage(stage: str, work: Path, stride: int, batches: int) -> dict:
     elif stage in ("train", "in_memory"):
         from panrecon_jax.association.store import load_association
         from panrecon_jax.perception.stage import load_perception
+        from panrecon_jax import workdir as wd
         from panrecon_jax.streaming import LazySequence
         from panrecon_jax.train import loop
 
@@ -192,10 +193,14 @@ def run_stage(stage: str, work: Path, stride: int, batches: int) -> dict:
             r.config.train.steps = batches
             with stages._scratch_dir(r, ".frames_stage2_") as cache:
                 data = stages._train_data(r, scene, cache, labels, features)
+                extra["stream_s"] = round(time.perf_counter() - t0, 1)
                 t1 = time.perf_counter()
                 loop.train(r.config, 2, data, r.norm, r.path("stage2"), progress=False,
                            log=lambda s: print(s, file=sys.stderr))
-                extra["step_s"] = round((time.perf_counter() - t1) / max(batches, 1), 2)
+                extra["train_s"] = round(time.perf_counter() - t1, 1)
+                # the loop's rate leaves the compiling first step out
+                rate = wd.read_jsonl(r.path("stage2", "metrics.jsonl"))[-1]["rays_per_s"]
+                extra["step_s"] = round(int(r.config.train.batch_rays) / rate, 2)
                 extra["frames_gib"] = round(data.frame_gib, 2)
         else:  # the frames on the device, as training holds a short scene
             r.config.train.device_frames_gib = float("inf")

@@ -96,3 +96,14 @@ def release_pages(array: np.ndarray) -> None:
     mapped = getattr(array, "_mmap", None)
     if isinstance(mapped, mmap.mmap) and not mapped.closed:
         mapped.madvise(mmap.MADV_DONTNEED)
+
+
+def frames_max(array: np.ndarray, block: int = 64) -> int:
+    """The largest value of a frame stack [N, ...] (0 if empty), `block` frames at a time
+    with a memory-mapped stack's pages dropped after each block (release_pages), so
+    checking a long scene's labels does not map all of them into memory."""
+    top = 0
+    for start in range(0, array.shape[0], block):
+        top = max(top, int(np.max(array[start:start + block], initial=0)))
+        release_pages(array)
+    return top

@@ -108,3 +108,15 @@ def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
             np.testing.assert_array_equal(np.asarray(host_tgt[k]), np.asarray(tgt[k]), k)
         for a, b in zip(host_rays, rays):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_frames_max_of_a_memory_mapped_stack_reads_it_in_blocks(tmp_path):
+    from panrecon_jax.streaming import frames_max
+
+    stack = np.random.default_rng(1).integers(0, 500, (7, 5, 4)).astype(np.uint16)
+    stack[5, 2, 3] = 999
+    np.save(tmp_path / "labels.npy", stack)
+    mapped = np.load(tmp_path / "labels.npy", mmap_mode="r")
+    assert frames_max(mapped, block=2) == frames_max(stack) == 999
+    assert frames_max(mapped[:, 1], block=3) == int(stack[:, 1].max())  # a view of the map
+    assert frames_max(np.zeros((0, 3), np.uint16)) == 0

@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from panrecon_jax.field.rays import Rays, camera_rays
-from panrecon_jax.streaming import checked_frames, release_pages, save_npy_frames
+from panrecon_jax.streaming import (checked_frames, frames_max, release_pages,
+                                    save_npy_frames)
 
 
 def clean_depth(depth) -> np.ndarray:
@@ -148,12 +149,13 @@ class TrainData:
             if thing_mask is None:
                 raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
             thing_mask = np.asarray(thing_mask, bool)
-            top = int(self.semantic.max(initial=0))
+            top = frames_max(self.semantic)
             if top >= thing_mask.shape[0]:
                 raise ValueError(f"TrainData.semantic has class id {top} but the registry has "
                                  f"only {thing_mask.shape[0] - 1} classes")
-            if num_instances is not None and int(self.instance.max(initial=0)) >= num_instances:
-                raise ValueError(f"TrainData.instance has id {int(self.instance.max())} but the "
+            top_id = frames_max(self.instance) if num_instances is not None else 0
+            if num_instances is not None and top_id >= num_instances:
+                raise ValueError(f"TrainData.instance has id {top_id} but the "
                                  f"field has {num_instances} instance slots (ids 0.."
                                  f"{num_instances - 1}); raise config.field.max_instances")
         return DeviceData(
