@@ -151,6 +151,10 @@ def config_problems(config) -> list[str]:
     if cells and (cells < 0 or block < 2 or block % 2 or cells % block):
         out.append(f"config.association.sky_cells={cells!r}: expected 0 (off) or a positive "
                    f"multiple of config.geometry.block={block!r} (even)")
+    if config.train.stage2_frozen and config.train.stage2_init != "stage1":
+        out.append(f"config.train.stage2_frozen=True keeps stage 1's geometry fixed, but "
+                   f"config.train.stage2_init={config.train.stage2_init!r} starts stage 2 from "
+                   "scratch: set stage2_init='stage1' or stage2_frozen=False")
     if not config.train.device_frames_gib >= 0:
         out.append(f"config.train.device_frames_gib={config.train.device_frames_gib!r}: expected "
                    ">= 0 GiB (0 = training frames always on the host)")

@@ -299,3 +299,54 @@ def test_params_load_from_a_checkpoint_with_another_optimiser_layout(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, got, params)
     with pytest.raises(ValueError, match=r"state\.msgpack"):
         loop.load_checkpoint(tmp_path, fresh_state(config))
+
+
+def test_stage2_frozen_trains_only_the_labels_with_the_full_steps_label_losses(room):
+    """train.stage2_frozen: geometry, colour and temperature stay bit-identical even with the
+    geometry losses on; the label losses of its first step are the full step's (same rays,
+    same detached weights); later steps lower them."""
+    from panrecon_jax.config import class_registry
+
+    config = make_config(**{"train.stage2_frozen": True})
+    full_config = make_config()
+    registry = class_registry(config)
+    data, norm = room
+    data = with_labels(data, registry)
+    dev = data.to_device(norm, thing_mask=registry.thing_mask(), num_instances=32)
+    state = fresh_state(config, stage=2)
+    before = jax.device_get(state.params)
+    _, full = step_mod.make_train_step(full_config, stage=2)(fresh_state(full_config, 2), dev)
+    fn = step_mod.make_train_step(config, stage=2)
+    metrics = []
+    for _ in range(12):
+        state, m = fn(state, dev)
+        metrics.append(jax.device_get(m))
+    assert set(metrics[0]) == {"loss", "semantic", "instance", "feature", "inv_s"}
+    for k in ("semantic", "instance", "feature"):
+        np.testing.assert_allclose(metrics[0][k], float(full[k]), rtol=1e-5, err_msg=k)
+    after = jax.device_get(state.params)
+    for name in ("sdf", "color", "xi"):
+        for a, b in zip(jax.tree.leaves(before[name]), jax.tree.leaves(after[name])):
+            np.testing.assert_array_equal(a, b)
+    for name in ("geometry", "color"):
+        np.testing.assert_array_equal(before["grid"][name], after["grid"][name])
+    assert not np.array_equal(before["grid"]["semantic"], after["grid"]["semantic"])
+    assert not np.array_equal(before["instance"][0]["w"], after["instance"][0]["w"])
+    assert metrics[-1]["semantic"] < metrics[0]["semantic"]
+    # no Adam moments are kept for the frozen branches
+    frozen_state = [x for x in jax.tree.leaves(state.opt_state)
+                    if x.shape == before["grid"]["geometry"].shape]
+    assert not frozen_state
+
+
+@pytest.mark.parametrize("key, value, expect", [
+    ("train.stage2_init", "scratch", "stage2_frozen=True keeps stage 1's geometry"),
+    ("train.device_frames_gib", -1.0, "device_frames_gib=-1.0: expected >= 0 GiB"),
+])
+def test_train_keys_that_cannot_work_are_reported_before_any_stage(key, value, expect):
+    from panrecon_jax.validate import config_problems
+
+    config = make_config(**{"train.stage2_frozen": True})
+    assert not [p for p in config_problems(config) if "stage2_frozen" in p or "frames_gib" in p]
+    problems = config_problems(make_config(**{"train.stage2_frozen": True, key: value}))
+    assert any(expect in p for p in problems), problems

@@ -305,6 +305,50 @@ def _query_rays(params, rays: Rays, t: jax.Array, spec: FieldSpec, labels: bool)
     return _at_samples(lambda x, d: query(params, x, d, spec, labels=labels), rays, t)
 
 
+def _samples_and_query(rays: Rays, key: jax.Array | None, spec: FieldSpec, xi: jax.Array,
+                       query_at) -> tuple[jax.Array, dict]:
+    """(t [R, S] sorted metres, query_at's dict at t, each [R, S, ...]): coarse samples, then
+    importance samples drawn from the coarse weights (detached). query_at(t) -> dict with
+    at least "sdf" [R, S']."""
+    sp = spec.sampling
+    k_coarse, k_imp = (None, None) if key is None else jax.random.split(key)
+    t = sampling.coarse_samples(rays, k_coarse, sp)
+    q = query_at(t)
+    if sp.n_importance:
+        w_c = render.weights_from_alpha(render.neus_alpha(jax.lax.stop_gradient(q["sdf"]),
+                                                          jax.lax.stop_gradient(xi)))
+        t_i = sampling.importance_samples(t, w_c, sp.n_importance, k_imp)
+        q_i = query_at(t_i)
+        t = jnp.concatenate([t, t_i], axis=-1)
+        order = jnp.argsort(t, axis=-1)
+        t = jnp.take_along_axis(t, order, axis=-1)
+        q = {k: _take_samples(jnp.concatenate([q[k], q_i[k]], axis=1), order) for k in q}
+    return t, q
+
+
+def _label_top(spec: FieldSpec, labels: bool) -> bool:
+    """Whether the label heads run only at each ray's label_samples heaviest samples."""
+    sp = spec.sampling
+    return labels and 0 < spec.label_samples < sp.n_band + sp.n_uniform + sp.n_importance
+
+
+def _composite_labels(params: dict, rays: Rays, t: jax.Array, w: jax.Array, q: dict,
+                      spec: FieldSpec) -> dict:
+    """semantic [R, C + 1], instance [R, I] (softmax, composited with DETACHED weights w
+    [R, S]), feature [R, D] and instance_feature [R, I]; the heads at every sample (from q)
+    or at the label_samples heaviest (_label_top)."""
+    w_det = jax.lax.stop_gradient(w)
+    if _label_top(spec, True):
+        w_det, top = jax.lax.top_k(w_det, spec.label_samples)
+        q = _at_samples(lambda x, _: label_heads(params, x, spec), rays,
+                        jnp.take_along_axis(t, top, axis=-1))
+    return {"semantic": render.composite(w_det, jax.nn.softmax(q["semantic_logits"], axis=-1)),
+            "instance": render.composite(w_det, jax.nn.softmax(q["instance_logits"], axis=-1)),
+            "feature": render.composite(w_det, q["feature"]),
+            # the instance head's raw outputs as an embedding (contrastive baseline, train/step.py)
+            "instance_feature": render.composite(w_det, q["instance_logits"])}
+
+
 def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
                 labels: bool = False, train: bool = False) -> dict:
     """Volume-render R rays (paper eq. 1 with NeuS alpha); pure and jit-friendly.
@@ -316,25 +360,10 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
     Per sample: t [R, S] metres, weights [R, S], sdf [R, S] (normalised), grad [R, S, 3].
     """
     spec = FieldSpec.from_config(field_cfg)
-    sp = spec.sampling
-    if not train:
-        key = None
-    k_coarse, k_imp = (None, None) if key is None else jax.random.split(key)
+    heads_everywhere = labels and not _label_top(spec, labels)
     xi = render.inv_s(params["xi"]["s0"])
-    t_c = sampling.coarse_samples(rays, k_coarse, sp)
-    n_total = t_c.shape[1] + sp.n_importance
-    label_top = labels and 0 < spec.label_samples < n_total
-    q = _query_rays(params, rays, t_c, spec, labels and not label_top)
-    t = t_c
-    if sp.n_importance:
-        w_c = render.weights_from_alpha(render.neus_alpha(jax.lax.stop_gradient(q["sdf"]),
-                                                          jax.lax.stop_gradient(xi)))
-        t_i = sampling.importance_samples(t_c, w_c, sp.n_importance, k_imp)
-        q_i = _query_rays(params, rays, t_i, spec, labels and not label_top)
-        t = jnp.concatenate([t_c, t_i], axis=-1)
-        order = jnp.argsort(t, axis=-1)
-        t = jnp.take_along_axis(t, order, axis=-1)
-        q = {k: _take_samples(jnp.concatenate([q[k], q_i[k]], axis=1), order) for k in q}
+    t, q = _samples_and_query(rays, key if train else None, spec, xi,
+                              lambda t: _query_rays(params, rays, t, spec, heads_everywhere))
     w = render.weights_from_alpha(render.neus_alpha(q["sdf"], xi))
     normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True), 1e-6)
     acc = jnp.sum(w, axis=-1)
@@ -349,19 +378,34 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
         "t": t, "weights": w, "sdf": q["sdf"], "grad": q["grad"],
     }
     if labels:
-        w_det = jax.lax.stop_gradient(w)
-        if label_top:  # label heads only where the (detached) weight is: the top samples
-            w_det, top = jax.lax.top_k(w_det, spec.label_samples)
-            lab = _at_samples(lambda x, _: label_heads(params, x, spec), rays,
-                              jnp.take_along_axis(t, top, axis=-1))
-        else:
-            lab = q
-        out["semantic"] = render.composite(w_det, jax.nn.softmax(lab["semantic_logits"], axis=-1))
-        out["instance"] = render.composite(w_det, jax.nn.softmax(lab["instance_logits"], axis=-1))
-        out["feature"] = render.composite(w_det, lab["feature"])
-        # the instance head's raw outputs as an embedding (contrastive baseline, train/step.py)
-        out["instance_feature"] = render.composite(w_det, lab["instance_logits"])
+        out.update(_composite_labels(params, rays, t, w, q, spec))
     return out
+
+
+def render_label_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
+                      train: bool = False) -> dict:
+    """render_rays' label outputs (semantic, instance, feature, instance_feature) on a FIXED
+    geometry: the samples and weights come from the SDF alone, detached (no SDF gradient,
+    no colour), so a step that trains only the label branches skips the geometry's
+    backward passes (train.stage2_frozen). Also returns depth [R] metres and weights [R, S]."""
+    spec = FieldSpec.from_config(field_cfg)
+    fixed = jax.lax.stop_gradient({k: params[k] for k in ("grid", "sdf", "xi")})
+    fixed["grid"] = {"geometry": fixed["grid"]["geometry"]}
+    heads_everywhere = not _label_top(spec, True)
+
+    def query_at(t):
+        def at(x, _):
+            out = {"sdf": _geometry(fixed, x, spec)[0]}
+            if heads_everywhere:
+                out.update(label_heads(params, x, spec))
+            return out
+        return _at_samples(at, rays, t)
+
+    xi = render.inv_s(fixed["xi"]["s0"])
+    t, q = _samples_and_query(rays, key if train else None, spec, xi, query_at)
+    w = render.weights_from_alpha(render.neus_alpha(q["sdf"], xi))
+    return {"depth": render.composite_scalar(w, render.interval_midpoints(t)), "weights": w,
+            **_composite_labels(params, rays, t, w, q, spec)}
 
 
 def sky_color(params: dict, dirs: jax.Array, field_cfg) -> jax.Array:

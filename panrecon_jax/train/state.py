@@ -8,6 +8,8 @@ step moves the normalised SDF by about lr, which is lr * SceneNorm.scale in metr
 a room but 90 cm on a 160 m street. Each rate decays exponentially to lr_decay_final of
 itself at the last step. Adam with b2 = 0.99 and
 eps = 1e-15 (Instant-NGP's settings for hash tables, whose rows get sparse gradients).
+With train.stage2_frozen, stage 2's geometry, colour and temperature are one "frozen" group
+that optax.set_to_zero leaves unchanged.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-GROUPS = ("grid", "decoder", "xi", "geometry_grid", "geometry_decoder")
+GROUPS = ("grid", "decoder", "xi", "geometry_grid", "geometry_decoder", "frozen")
+# what stage 2 keeps fixed with train.stage2_frozen: stage 1's geometry, colour and temperature
+FROZEN_TOP = ("sdf", "color", "xi", "sky")
+FROZEN_GRIDS = ("geometry", "color")
 
 
 class TrainState(NamedTuple):
@@ -30,9 +35,12 @@ class TrainState(NamedTuple):
     key: jax.Array  # uint32 [2], the run's base key (the step folds its index in)
 
 
-def param_groups(params: dict) -> dict:
-    """The group name of every leaf, as a pytree of strings shaped like params."""
+def param_groups(params: dict, *, frozen: bool = False) -> dict:
+    """The group name of every leaf, as a pytree of strings shaped like params; frozen: the
+    stage-1 branches (FROZEN_TOP, FROZEN_GRIDS) form the group "frozen"."""
     def group(top: str, path) -> str:
+        if frozen and (top in FROZEN_TOP or (top == "grid" and path[0].key in FROZEN_GRIDS)):
+            return "frozen"
         if top == "xi":
             return "xi"
         if top == "grid":
@@ -43,11 +51,12 @@ def param_groups(params: dict) -> dict:
             for k, v in params.items()}
 
 
-def make_optimizer(train_cfg, total_steps: int, *,
-                   geometry_scale: float = 1.0) -> optax.GradientTransformation:
+def make_optimizer(train_cfg, total_steps: int, *, geometry_scale: float = 1.0,
+                   frozen: bool = False) -> optax.GradientTransformation:
     """Adam per group with exponential decay to lr_decay_final at `total_steps`.
 
     geometry_scale: a further factor on the geometry groups (stage 2 from stage 1's geometry).
+    frozen: the stage-1 branches get no update and no Adam state (train.stage2_frozen).
     """
     final = float(train_cfg.lr_decay_final)
     if not 0 < final <= 1:
@@ -65,7 +74,8 @@ def make_optimizer(train_cfg, total_steps: int, *,
     tx = {g: optax.adam(optax.exponential_decay(lr, transition_steps=steps, decay_rate=final),
                         b1=0.9, b2=0.99, eps=1e-15)
           for g, lr in rates.items()}
-    return optax.multi_transform(tx, param_groups)
+    tx["frozen"] = optax.set_to_zero()
+    return optax.multi_transform(tx, lambda params: param_groups(params, frozen=frozen))
 
 
 def init_state(params: dict, optimizer: optax.GradientTransformation, seed: int) -> TrainState:

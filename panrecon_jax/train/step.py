@@ -5,7 +5,9 @@ fold_in(state.key, state.step), so a resumed run draws exactly what an uninterru
 does. Learning-rate schedules run on state.step inside optax, never as Python floats.
 Stage 1: depth, SDF (near / far), eikonal, colour. Stage 2 adds semantic, instance and
 feature losses on DETACHED rendering weights (field/model.py), so labels do not bend
-geometry. The instance loss follows config.association.method: cross-entropy to the global
+geometry; with train.stage2_frozen it keeps stage 1's geometry and colour fixed and has the
+label losses only (model.render_label_rays: no SDF gradient, no colour). The instance
+loss follows config.association.method: cross-entropy to the global
 ids (graph, tracking, gt_boxes); for linear_assignment, cross-entropy to the slots each
 batch's per-frame masks are Hungarian-matched to (scipy on the host via jax.pure_callback,
 fixed shapes: up to one mask per ray; association/linear_assignment.py); for contrastive, a
@@ -32,7 +34,8 @@ import numpy as np
 from panrecon_jax.association.associate import PER_FRAME_METHODS
 from panrecon_jax.association.linear_assignment import hungarian_slots
 from panrecon_jax.field import losses
-from panrecon_jax.field.model import FieldSpec, render_rays, sdf_and_grad
+from panrecon_jax.field.model import (FieldSpec, render_label_rays, render_rays,
+                                      sdf_and_grad)
 from panrecon_jax.field.rays import metres_per_t
 from panrecon_jax.field.render import inv_s
 from panrecon_jax.train import parallel
@@ -71,6 +74,7 @@ class StepSpec:
     devices: int = 1  # config.train.devices resolved: > 1 shards the rays (train/parallel.py)
     instance_loss: str = "global"  # global | linear_assignment | contrastive (module docstring)
     contrastive_temperature: float = 0.1
+    frozen: bool = False  # stage 2 trains the label branches only (train.stage2_frozen)
 
     @classmethod
     def from_config(cls, config, stage: int) -> "StepSpec":
@@ -93,7 +97,8 @@ class StepSpec:
                    total_steps=total_steps(config, stage),
                    devices=parallel.num_devices(config),
                    instance_loss=method if method in PER_FRAME_METHODS else "global",
-                   contrastive_temperature=float(config.association.contrastive_temperature))
+                   contrastive_temperature=float(config.association.contrastive_temperature),
+                   frozen=stage == 2 and bool(t.stage2_frozen))
 
 
 def instance_targets(semantic: jax.Array, instance: jax.Array,
@@ -186,6 +191,9 @@ def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
     # batch: (rays, targets) gathered on the host for k_batch, or drawn here from data's frames
     rays, tgt = sample_batch(data, k_batch, spec.batch_rays) if batch is None else batch
     rays, tgt = parallel.shard_rays((rays, tgt), parallel.ray_mesh(spec.devices))
+    if spec.frozen:  # stage 1's geometry and colour fixed: their losses are constants
+        out = render_label_rays(params, rays, k_render, spec.field, train=True)
+        return _label_terms(out, tgt, data, spec)
     labels = spec.stage == 2
     out = render_rays(params, rays, k_render, spec.field, labels=labels, train=True)
     ones = jnp.ones_like(rays.depth)
@@ -204,12 +212,18 @@ def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
         eik = 0.5 * (eik + losses.eikonal(grad=g, mask=jnp.ones_like(x[:, 0])))
     terms["eikonal"] = eik
     if labels:
-        sem = tgt["semantic"]
-        terms["semantic"] = losses.cross_entropy(probs=out["semantic"], labels=sem, mask=sem > 0)
-        terms["instance"] = _instance_term(out, tgt, data, spec)
-        if "feature" in tgt:
-            terms["feature"] = losses.feature_l2(pred=out["feature"], target=tgt["feature"],
-                                                 mask=ones)
+        terms.update(_label_terms(out, tgt, data, spec))
+    return terms
+
+
+def _label_terms(out: dict, tgt: dict, data: DeviceData, spec: StepSpec) -> dict:
+    """Stage 2's semantic, instance and (with features) feature losses of rendered rays."""
+    sem = tgt["semantic"]
+    terms = {"semantic": losses.cross_entropy(probs=out["semantic"], labels=sem, mask=sem > 0),
+             "instance": _instance_term(out, tgt, data, spec)}
+    if "feature" in tgt:
+        terms["feature"] = losses.feature_l2(pred=out["feature"], target=tgt["feature"],
+                                             mask=jnp.ones_like(sem, jnp.float32))
     return terms
 
 
@@ -219,7 +233,8 @@ def _optimizer(spec: StepSpec):
     geometry_scale = 1.0
     if spec.stage == 2 and str(train.stage2_init) == "stage1":
         geometry_scale = float(train.stage2_geometry_lr_scale)
-    return make_optimizer(train, spec.total_steps, geometry_scale=geometry_scale)
+    return make_optimizer(train, spec.total_steps, geometry_scale=geometry_scale,
+                          frozen=spec.frozen)
 
 
 def optimizer_for(config, *, stage: int):
