@@ -192,7 +192,9 @@ def get_config() -> ml_collections.ConfigDict:
     # the full rate moved every table entry by ~lr in the first Adam steps and undid stage 1
     # (room depth L1 0.010 -> 0.125 m at step 50; street 0.17 -> 15 m)
     t.stage2_geometry_lr_scale = 0.1
-    t.stage2_frozen = False  # stage 2 trains the label branches only, stage 1's geometry, colour and temperature fixed (a cheaper step)
+    # ours: stage 2 trains the label branches only, on stage 1's fixed geometry, colour and temperature: 0.31 s
+    # a step instead of 1.08 s, room seeds 0-2 within 0.4 points of training them on (docs/method.md)
+    t.stage2_frozen = True
     t.log_every = 50
     t.ckpt_every = 500
     t.ckpt_every_s = 120.0  # also checkpoint after this many seconds (a kill loses at most this; 0 = steps only)

@@ -29,6 +29,7 @@ def get_config():
     c.train.stage1_steps = b.train.stage1_steps
     c.train.stage2_steps = b.train.stage2_steps
     c.train.stage2_init = "stage1"
+    c.train.stage2_frozen = False  # the propagation figures were measured with stage 2's geometry trained
     c.train.log_every = 50
     c.train.ckpt_every = 500
     return c

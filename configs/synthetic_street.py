@@ -23,6 +23,9 @@ def outdoor(c) -> None:
     c.field.sdf_init = "ground_plane"  # no sphere in the box holds a 160 m drive's cameras
     c.field.background = "sky"  # no depth returns from the sky, but it has a colour
     c.association.visibility_tol_m = 0.3
+    # stage 2 keeps refining the street's geometry (seed 0: Chamfer 46.7 cm after stage 1,
+    # 43.9 after stage 2); a frozen stage 2 is not yet measured on the street
+    c.train.stage2_frozen = False
 
 
 def get_config():

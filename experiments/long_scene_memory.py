@@ -191,6 +191,7 @@ def run_stage(stage: str, work: Path, stride: int, batches: int) -> dict:
                                                                frames[f].instance]))
         if stage == "train":  # stage 2 as stages.run_stage2 trains it, for `batches` steps
             r.config.train.steps = batches
+            r.config.train.stage2_frozen = False  # no stage-1 field here; the heavier step
             with stages._scratch_dir(r, ".frames_stage2_") as cache:
                 data = stages._train_data(r, scene, cache, labels, features)
                 extra["stream_s"] = round(time.perf_counter() - t0, 1)

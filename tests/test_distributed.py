@@ -25,7 +25,8 @@ SCRIPT = r"""
 import json, sys, time
 t_start = time.time()
 process_id, port, workdir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
-overrides = {"train.log_every": 2, "train.ckpt_every": 1000, "train.ckpt_every_s": 0.0}
+overrides = {"train.log_every": 2, "train.ckpt_every": 1000, "train.ckpt_every_s": 0.0,
+             "train.stage2_frozen": False}  # a fresh field: every branch trains
 if process_id >= 0:
     overrides.update({"train.distributed": True, "train.devices": 0, "train.num_processes": 2,
                       "train.process_id": process_id,

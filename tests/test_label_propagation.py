@@ -35,6 +35,7 @@ SMOKE = str(REPO / "configs" / "smoke.py")
 E2E = {"data.synthetic.num_frames": 20, "data.synthetic.height": 60, "data.synthetic.width": 80,
        "field.semantic_hidden": 128, "field.sampling.n_importance": 0,
        "field.sampling.n_uniform": 8, "train.steps": 400, "train.stage2_init": "scratch",
+       "train.stage2_frozen": False,
        "train.log_every": 100, "train.ckpt_every": 400}
 
 

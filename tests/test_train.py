@@ -144,7 +144,7 @@ def test_stage2_trains_labels_without_bending_geometry(room):
     # no importance samples: half the graph to compile (stage 1's test covers that path)
     config = make_config(**{f"train.weights.{k}": 0.0
                             for k in ("depth", "sdf_near", "sdf_far", "eikonal", "color")},
-                         **{"field.sampling.n_importance": 0})
+                         **{"field.sampling.n_importance": 0, "train.stage2_frozen": False})
     from panrecon_jax.config import class_registry
     registry = class_registry(config)
     data, norm = room
@@ -271,7 +271,8 @@ def test_a_checkpoint_of_another_grid_size_is_refused_by_name(tmp_path):
 def test_stage2_continues_stage1_geometry_at_a_lower_rate(init, expect):
     """A first Adam step moves each leaf by its rate: stage 2 from stage 1 moves the geometry
     by stage2_geometry_lr_scale x lr, the fresh label table by the full lr."""
-    config = make_config(**{"train.stage2_init": init, "train.stage2_geometry_lr_scale": 0.1})
+    config = make_config(**{"train.stage2_init": init, "train.stage2_geometry_lr_scale": 0.1,
+                            "train.stage2_frozen": False})
     params = loop.initial_params(config, 2)
     tx = step_mod.optimizer_for(config, stage=2)
     grads = jax.tree.map(jnp.ones_like, params)
@@ -308,7 +309,7 @@ def test_stage2_frozen_trains_only_the_labels_with_the_full_steps_label_losses(r
     from panrecon_jax.config import class_registry
 
     config = make_config(**{"train.stage2_frozen": True})
-    full_config = make_config()
+    full_config = make_config(**{"train.stage2_frozen": False})
     registry = class_registry(config)
     data, norm = room
     data = with_labels(data, registry)

@@ -271,6 +271,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     if stage == 2 and not data.has_labels:
         raise ValueError("stage 2 training needs TrainData with semantic and instance labels "
                          "(TrainData.with_labels)")
+    if stage == 2 and bool(config.train.stage2_frozen) and builds_fresh_field(config, 2,
+                                                                               init_params):
+        raise ValueError("config.train.stage2_frozen keeps stage 1's geometry fixed: stage 2 "
+                         "needs stage 1's params (init_params), or set stage2_frozen=False")
     if stage == 1:  # stage 1 never sees labels, whatever data carries
         data = dataclasses.replace(data, semantic=None, instance=None, features=None)
     host_data = data.host_arrays(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
