@@ -10,6 +10,9 @@ colour grids 16 levels x 2 features, T = 2^19, resolution 16 -> 2048; SDF MLP 1 
 15-d feature output; colour MLP 3 x 64; 4096 rays x 64 samples (24 band, 24 uniform, 16
 importance); depth, colour, SDF and eikonal losses.
 
+"stage2" holds the default stage-2 step's median seconds with the geometry trained
+(trained_step_s) and fixed (frozen_step_s, train.stage2_frozen), timed in turn.
+
 Step FLOPs are counted from the MLP shapes only (hash-grid gathers are memory-bound and
 not counted): per sample, the SDF MLP runs forward, its input-gradient pass (eikonal /
 normals) and the backward of both (about 2x each), so 6x its forward FLOPs; the colour
@@ -131,6 +134,49 @@ def bench_step(config, data, norm, *, steps: int) -> dict:
             "loss_finite": bool(np.isfinite(float(m["loss"])))}
 
 
+def labelled(data, config):
+    """data with random stage-2 labels and features (only their shapes matter for speed)."""
+    from panrecon_jax.config import class_registry
+
+    n, h, w = data.depth.shape
+    rng = np.random.default_rng(0)
+    classes = class_registry(config).num_classes
+    feats = rng.normal(size=(n, h // 14 + 1, w // 14 + 1, int(config.field.feature_dim)))
+    return data.with_labels(rng.integers(1, classes + 1, (n, h, w)).astype(np.uint16),
+                            rng.integers(0, 5, (n, h, w)).astype(np.uint16),
+                            feats.astype(np.float16))
+
+
+def bench_stage2(data, norm, *, steps: int) -> dict:
+    """Median seconds of the default stage-2 step with stage 1's geometry trained and fixed
+    (train.stage2_frozen), the two timed in turn in this process (same load on both)."""
+    from panrecon_jax.config import class_registry
+
+    fns, states, dev = {}, {}, None
+    for frozen in (False, True):
+        config = load_config(str(CONFIGS / "base.py"), {"train.stage2_frozen": frozen})
+        registry = class_registry(config)
+        if dev is None:
+            dev = labelled(data, config).to_device(
+                norm, thing_mask=registry.thing_mask(),
+                num_instances=int(config.field.max_instances))
+        params = loop.initial_params(config, 2, init_params=loop.initial_params(config, 1))
+        fns[frozen] = step_mod.make_train_step(config, stage=2)
+        states[frozen] = init_state(params, step_mod.optimizer_for(config, stage=2), 0)
+        for _ in range(2):  # compile + one warm step
+            states[frozen], m = fns[frozen](states[frozen], dev)
+            jax.block_until_ready(m)
+    times = {False: [], True: []}
+    for _ in range(steps):
+        for frozen in (False, True):
+            t0 = time.perf_counter()
+            states[frozen], m = fns[frozen](states[frozen], dev)
+            jax.block_until_ready(states[frozen])
+            times[frozen].append(time.perf_counter() - t0)
+    return {"trained_step_s": float(np.median(times[False])),
+            "frozen_step_s": float(np.median(times[True]))}
+
+
 def run_field_benchmarks(*, steps: int = 5) -> dict:
     """All field benchmark figures as a dict (see module docstring)."""
     data, norm = box_room()
@@ -143,6 +189,7 @@ def run_field_benchmarks(*, steps: int = 5) -> dict:
         d["flops_ratio"] = d["step_gflop"] / d["step_s"] / gflops
     out["matmul_gflops"] = gflops
     out["reference"] = reference
+    out["stage2"] = bench_stage2(data, norm, steps=steps)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["note"] = ("2 shared CPU cores: other jobs may run at the same time; compare ratios "
                    "within one run")
