@@ -193,7 +193,7 @@ def get_config() -> ml_collections.ConfigDict:
     # (room depth L1 0.010 -> 0.125 m at step 50; street 0.17 -> 15 m)
     t.stage2_geometry_lr_scale = 0.1
     # ours: stage 2 trains the label branches only, on stage 1's fixed geometry, colour and temperature: 0.31 s
-    # a step instead of 1.08 s, room seeds 0-2 within 0.4 points of training them on (docs/method.md)
+    # a step instead of 1.08 s, room seeds 0-2 within 0.7 points of training them on (docs/method.md)
     t.stage2_frozen = True
     t.log_every = 50
     t.ckpt_every = 500
