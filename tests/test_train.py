@@ -55,6 +55,16 @@ def with_labels(data: TrainData, registry) -> TrainData:
     return data.with_labels(sem, inst, feats)
 
 
+def labelled_device_data(config, room):
+    """The room's frames with with_labels' maps, as stage 2's device data."""
+    from panrecon_jax.config import class_registry
+
+    registry = class_registry(config)
+    data, norm = room
+    return with_labels(data, registry).to_device(norm, thing_mask=registry.thing_mask(),
+                                                 num_instances=32)
+
+
 @pytest.fixture(scope="module")
 def room():
     return box_room()
@@ -145,11 +155,7 @@ def test_stage2_trains_labels_without_bending_geometry(room):
     config = make_config(**{f"train.weights.{k}": 0.0
                             for k in ("depth", "sdf_near", "sdf_far", "eikonal", "color")},
                          **{"field.sampling.n_importance": 0, "train.stage2_frozen": False})
-    from panrecon_jax.config import class_registry
-    registry = class_registry(config)
-    data, norm = room
-    data = with_labels(data, registry)
-    dev = data.to_device(norm, thing_mask=registry.thing_mask(), num_instances=32)
+    dev = labelled_device_data(config, room)
     state = fresh_state(config, stage=2)
     before = jax.device_get(state.params)
     fn = step_mod.make_train_step(config, stage=2)
@@ -306,14 +312,9 @@ def test_stage2_frozen_trains_only_the_labels_with_the_full_steps_label_losses(r
     """train.stage2_frozen: geometry, colour and temperature stay bit-identical even with the
     geometry losses on; the label losses of its first step are the full step's (same rays,
     same detached weights); later steps lower them."""
-    from panrecon_jax.config import class_registry
-
     config = make_config(**{"train.stage2_frozen": True})
     full_config = make_config(**{"train.stage2_frozen": False})
-    registry = class_registry(config)
-    data, norm = room
-    data = with_labels(data, registry)
-    dev = data.to_device(norm, thing_mask=registry.thing_mask(), num_instances=32)
+    dev = labelled_device_data(config, room)
     state = fresh_state(config, stage=2)
     before = jax.device_get(state.params)
     _, full = step_mod.make_train_step(full_config, stage=2)(fresh_state(full_config, 2), dev)
