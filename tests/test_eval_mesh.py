@@ -127,3 +127,41 @@ def test_mesh_mcov_is_standard_an_instance_spilling_onto_stuff_pays_for_it():
     iou1 = n1 / (n1 + n_spill)  # the prediction's extra vertices on stuff count against it
     assert (inst == 2).any()  # instance 2 stays exact: IoU 1
     assert out["mesh_mcov"] == pytest.approx((iou1 + 1.0) / 2) and out["mesh_mcov"] < 1.0
+
+
+
+def test_observed_gt_vertices_face_the_camera_where_the_mesh_is_one_sided():
+    """A flat box on the floor (4 cm, like a chair leg's end): its bottom face is within the
+    depth margin of what the camera sees, but faces the floor, so no camera above sees it;
+    the floor quad counts whichever way it is wound."""
+    from panrecon_jax.data import primitives as prim
+    from panrecon_jax.data import raycast
+    from panrecon_jax.evaluation.labels3d import observed_part
+
+    c2w = raycast.look_at(np.array([0.0, -1.5, 1.5]), np.zeros(3))[None]
+    for floor_y in ((0, 1, 0), (0, -1, 0)):  # the floor quad wound up, then down
+        parts = prim.PartSet.pack([
+            prim.Part(prim.QUAD, (0, 0, 0), (1.0, 1.0, 0), R=prim.axes_matrix((1, 0, 0), floor_y),
+                      semantic=1),
+            prim.Part(prim.BOX, (0, 0, 0.02), (0.1, 0.1, 0.02), semantic=2, instance=1)])
+        mesh = prim.labelled_mesh(parts, max_edge=0.05)
+        depth = raycast.render_frames(parts, K[0], c2w, 128, 128)["depth"]
+        v, inst = np.asarray(mesh.vertices), mesh.vertex_attributes["instance"]
+        bottom = (inst == 1) & (v[:, 2] < 1e-9) & (np.abs(v[:, :2]) < 0.1 - 1e-9).all(1)
+        top = (inst == 1) & (v[:, 2] > 0.04 - 1e-9)
+        near_floor = (inst == 0) & (np.abs(v[:, 0]) < 0.3) & (v[:, 1] < -0.3)
+        assert bottom.sum() >= 4 and top.any() and near_floor.any()
+
+        seen = observed_part(mesh, K=K, c2w=c2w, depth=depth)
+        seen_box = {tuple(p) for p, i in zip(np.round(seen.vertices, 9),
+                                              seen.vertex_attributes["instance"]) if i == 1}
+        seen_all = {tuple(p) for p in np.round(seen.vertices, 9)}
+        as_set = lambda m: {tuple(p) for p in np.round(v[m], 9)}  # noqa: E731
+        assert as_set(top) <= seen_box and as_set(near_floor) <= seen_all
+        assert not as_set(bottom) & seen_box  # under the box, on the floor: never seen
+        # without the mark (a scan's mesh, orientation unknown) depth alone keeps the bottom
+        del mesh.vertex_attributes["one_sided"]
+        plain = observed_part(mesh, K=K, c2w=c2w, depth=depth)
+        plain_box = {tuple(p) for p, i in zip(np.round(plain.vertices, 9),
+                                               plain.vertex_attributes["instance"]) if i == 1}
+        assert as_set(bottom) & plain_box

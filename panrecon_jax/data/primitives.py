@@ -308,8 +308,10 @@ def part_mesh(kind: int, size: np.ndarray, max_edge: float) -> tuple[np.ndarray,
 
 
 def labelled_mesh(parts: PartSet, *, max_edge: float) -> trimesh.Trimesh:
-    """World-frame mesh of all parts with int vertex_attributes 'semantic' and 'instance'."""
-    verts, faces, sem, inst = [], [], [], []
+    """World-frame mesh of all parts with int vertex_attributes 'semantic', 'instance' and
+    'one_sided' (1 on solids, whose faces point outward and are seen from outside only; 0 on
+    quads, sheets the renderer shows from either side whatever their winding)."""
+    verts, faces, sem, inst, solid = [], [], [], [], []
     offset = 0
     cache: dict = {}
     for i in range(len(parts)):
@@ -321,7 +323,9 @@ def labelled_mesh(parts: PartSet, *, max_edge: float) -> trimesh.Trimesh:
         faces.append(f + offset)
         sem.append(np.full(len(v), parts.semantic[i], np.int64))
         inst.append(np.full(len(v), parts.instance[i], np.int64))
+        solid.append(np.full(len(v), int(parts.kind[i]) != QUAD, np.int64))
         offset += len(v)
     return trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False,
                            vertex_attributes={"semantic": np.concatenate(sem),
-                                              "instance": np.concatenate(inst)})
+                                              "instance": np.concatenate(inst),
+                                              "one_sided": np.concatenate(solid)})

@@ -36,18 +36,33 @@ def _gt_labels(gt_mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
     return sem, inst
 
 
+def _facing_normals(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """float64 [V, 3] for observed_mask's facing test: vertex normals on the vertices marked
+    one-sided, zero rows (either side) elsewhere; None when the mesh marks no vertex."""
+    attrs = getattr(mesh, "vertex_attributes", {}) or {}
+    if "one_sided" not in attrs or len(mesh.faces) == 0:
+        return None
+    one_sided = np.asarray(attrs["one_sided"]).reshape(-1) != 0
+    return np.where(one_sided[:, None], np.asarray(mesh.vertex_normals, np.float64), 0.0)
+
+
 def observed_part(gt_mesh: trimesh.Trimesh, *, K: np.ndarray, c2w: np.ndarray, depth,
                   margin_m: float = 0.05) -> trimesh.Trimesh:
-    """The labelled GT vertices some frame saw (a vertex-only mesh with the same attributes).
+    """The labelled GT vertices some frame saw from their front (a vertex-only mesh with the
+    same attributes).
 
-    Culled like the geometric metrics (evaluation.mesh.observed_mask): a synthetic GT mesh
-    also has surfaces no frame observed (undersides, backs against walls) that no method
-    could label; real GT meshes (ScanNet) are scans, so they hold observed surfaces only.
+    Culled like the geometric metrics (evaluation.mesh.observed_mask), and by facing where
+    the mesh says its faces are one-sided: a synthetic GT mesh also has surfaces no frame
+    observed (undersides, backs against walls) that no method could label, and those lying
+    on another surface (a chair leg's bottom on the floor) pass the depth test, so a vertex
+    of vertex_attributes 'one_sided' != 0 also needs its normal towards the camera (the
+    synthetic meshes mark their solids so; their quads are seen from both sides). Real GT
+    meshes (ScanNet) are scans, so they hold observed surfaces only and carry no such mark.
     K [N, 3, 3], c2w [N, 4, 4]; depth float [N, H, W] m or a callable frame -> [H, W].
     """
     sem, inst = _gt_labels(gt_mesh)
     seen = observed_mask(np.asarray(gt_mesh.vertices), K=K, c2w=c2w, depth=depth,
-                         margin_m=margin_m)
+                         margin_m=margin_m, normals=_facing_normals(gt_mesh))
     out = trimesh.Trimesh(np.asarray(gt_mesh.vertices)[seen], np.zeros((0, 3), np.int64),
                           process=False)
     out.vertex_attributes = {"semantic": sem[seen], "instance": inst[seen]}
@@ -61,7 +76,7 @@ def observed_gt_in_run_ids(scene, registry, *, margin_m: float = 0.05) -> trimes
     sem = registry.remap_table(scene.classes)[np.asarray(g.vertex_attributes["semantic"], np.int64)]
     inst = np.asarray(g.vertex_attributes["instance"], np.int64)
     gt = trimesh.Trimesh(np.asarray(g.vertices), np.asarray(g.faces), process=False)
-    gt.vertex_attributes = {"semantic": sem,
+    gt.vertex_attributes = {**g.vertex_attributes, "semantic": sem,
                             "instance": np.where(registry.thing_mask()[sem], inst, 0)}
     return observed_part(gt, K=scene.K, c2w=scene.eval_c2w, depth=scene.eval_depth,
                          margin_m=margin_m)  # exact poses / depth: GT side

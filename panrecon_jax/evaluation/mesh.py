@@ -21,16 +21,25 @@ DepthSource = np.ndarray | Callable[[int], np.ndarray]
 
 
 def observed_mask(points: np.ndarray, *, K: np.ndarray, c2w: np.ndarray, depth: DepthSource,
-                  margin_m: float = 0.05) -> np.ndarray:
+                  margin_m: float = 0.05, normals: np.ndarray | None = None) -> np.ndarray:
     """bool [P]: world points [P, 3] seen by at least one frame (see module docstring).
 
     K [N, 3, 3], c2w [N, 4, 4]; depth: float [N, H, W] metres (0 = none) or a callable
-    frame index -> [H, W]. Loops over frames, projecting only points not yet seen.
+    frame index -> [H, W]. normals: float [P, 3] outward surface normals, or None; a frame
+    sees a point of nonzero normal only from its front (n . (camera - point) > 0), so a face
+    lying on another surface (a box's bottom on the floor, a back against a wall) passes the
+    depth test but is never seen; zero rows are seen from either side. Loops over frames,
+    projecting only points not yet seen.
     """
     K, c2w = np.asarray(K), np.asarray(c2w)
     if K.ndim != 3 or K.shape[1:] != (3, 3) or c2w.shape != (len(K), 4, 4):
         raise ValueError(f"K must be [N, 3, 3] and c2w [N, 4, 4] with the same N, got "
                          f"{K.shape} and {c2w.shape}")
+    if normals is not None:
+        if np.shape(normals) != np.shape(points):
+            raise ValueError(f"normals {np.shape(normals)} must match points {np.shape(points)}")
+        normals = np.asarray(normals, np.float64)
+        either_side = ~normals.any(axis=1)
     seen = np.zeros(len(points), bool)
     for i in range(len(K)):
         todo = np.flatnonzero(~seen)
@@ -44,6 +53,9 @@ def observed_mask(points: np.ndarray, *, K: np.ndarray, c2w: np.ndarray, depth: 
         u = np.floor(uv[:, 0] + 0.5).astype(np.int64)
         v = np.floor(uv[:, 1] + 0.5).astype(np.int64)
         inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        if normals is not None:
+            facing = np.einsum("ij,ij->i", normals[todo], c2w[i, :3, 3] - points[todo]) > 0
+            inside &= facing | either_side[todo]
         dz = d[np.where(inside, v, 0), np.where(inside, u, 0)]
         seen[todo[inside & (dz > 0) & (z <= dz + margin_m)]] = True
     return seen
