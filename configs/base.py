@@ -294,4 +294,6 @@ def get_config() -> ml_collections.ConfigDict:
     c.pipeline = pl = ml_collections.ConfigDict()
     pl.stop_after = ""  # perception | stage1 | association | stage2 | export | eval
     pl.rerun = ""  # comma-separated stages to recompute even when complete
+    pl.profile_dir = ""  # jax.profiler traces of every stage run here, <dir>/<stage>/; "" = off (panrecon_jax/profiling.py)
+    pl.profile_steps = 5  # with profile_dir: steps traced per training stage, after the compiling first
     return c

@@ -21,7 +21,7 @@ from typing import Callable
 import ml_collections
 import numpy as np
 
-from panrecon_jax import validate
+from panrecon_jax import profiling, validate
 from panrecon_jax import workdir as wd
 from panrecon_jax.config import (base_defaults, class_registry, complete_from_defaults,
                                  config_to_dict, set_key, workdir_of)
@@ -255,7 +255,8 @@ def _run_stages(r: Run) -> dict:
             r.marker(stage).unlink(missing_ok=True)
             log(f"[{i + 1}/{len(STAGES)}] {stage} ...")
             t0 = time.time()
-            fns[stage](r)
+            with profiling.stage_trace(config, stage):  # config.pipeline.profile_dir
+                fns[stage](r)
             seconds = time.time() - t0
             r.write_marker(stage, seconds)
             log(f"[{i + 1}/{len(STAGES)}] {stage}: done in {seconds:.1f} s")

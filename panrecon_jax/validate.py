@@ -138,6 +138,9 @@ def config_problems(config) -> list[str]:
     unknown = [s for s in rerun if s not in STAGES]
     if unknown:
         out.append(f"config.pipeline.rerun names unknown stages {unknown}; stages: {list(STAGES)}")
+    if int(config.pipeline.profile_steps) < 1:
+        out.append(f"config.pipeline.profile_steps must be >= 1 (training steps traced with "
+                   f"pipeline.profile_dir), got {config.pipeline.profile_steps}")
     d = config.data
     for key, ok, expected in (("frame_stride", d.frame_stride >= 1, ">= 1"),
                               ("max_frames", d.max_frames >= 0, ">= 0 (0 = all)"),
