@@ -284,6 +284,10 @@ def get_config() -> ml_collections.ConfigDict:
     # 3D class and instance of the nearest stage-1 vertex, the field's where it has no class
     # (ours: experiments/mesh_label_gap.py; per-frame baselines have no 3D labels: field)
     x.vertex_labels = "association"
+    # rendered views (export, and the eval's scored views): a (class, instance) segment under this
+    # share of a view's pixels is left unlabelled, 2D panoptic post-processing (ours; 0 = off;
+    # room seeds 0-2: PQ^s 61.9 -> 66.7 at 0.001, mIoU and mCov unchanged; 0.0005-0.002 alike)
+    x.min_segment_share = 0.001
     x.viewer = True  # export/viewer.html: self-contained three.js page (export/viewer.py)
     x.viewer_max_faces = 150_000  # the page's mesh is decimated above this (about 4 MB of HTML)
     x.scannet = True  # export/scannet/: ScanNet benchmark label files (export/scannet.py)

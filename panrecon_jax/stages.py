@@ -271,7 +271,8 @@ def run_export(r) -> None:
     test = _test_scene(r) if len(r.split[1]) else _train_scene(r).select([0])
     views = {"K": test.K, "c2w": test.c2w, "names": test.names, "height": test.height,
              "width": test.width, "depth_range": _depth_range(test)}
-    render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic)
+    render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic,
+                                  min_segment_share=float(r.config.export.min_segment_share))
     summary = write_exports(
         r.dir, r.classes, r.config.export,
         mesh={"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
@@ -384,15 +385,18 @@ def _view_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
     """Per view 'rgb', 'semantic', 'instance' from the final field, as config.eval.render.
 
     Surface renders reuse the export's render of a view where it wrote one (the held-out
-    path views); other views (off-path) are traced here.
+    path views); other views (off-path) are traced here. Every view's labels lose their
+    segments below config.export.min_segment_share, as the export's renders do (idempotent,
+    so a render the export wrote before the key existed is scored as one written now).
     """
-    from panrecon_jax.geometry.views import label_images, surface_render_fn
+    from panrecon_jax.geometry.views import drop_small_segments, label_images, surface_render_fn
 
+    share = float(r.config.export.min_segment_share)
     how = str(r.config.eval.render)
     if how == "volume":
         ic = _instance_class(r)
         return [label_images(params, test.K[i], test.c2w[i], test.height, test.width, r.norm,
-                             r.config.field, thing, instance_class=ic)
+                             r.config.field, thing, instance_class=ic, min_segment_share=share)
                 for i in range(test.num_frames)]
     if how != "surface":
         raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")
@@ -403,6 +407,9 @@ def _view_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
             render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing,
                                                        instance_class=_instance_class(r))
             pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
+        if "semantic" in pred:
+            pred["semantic"], pred["instance"] = drop_small_segments(
+                pred["semantic"], pred["instance"], thing, share)
         out.append(pred)
     return out
 

@@ -138,6 +138,10 @@ def config_problems(config) -> list[str]:
     unknown = [s for s in rerun if s not in STAGES]
     if unknown:
         out.append(f"config.pipeline.rerun names unknown stages {unknown}; stages: {list(STAGES)}")
+    share = float(config.export.min_segment_share)
+    if not 0.0 <= share < 1.0:
+        out.append(f"config.export.min_segment_share={share}: expected a share of a view's "
+                   "pixels in [0, 1) (0 = keep every segment)")
     if int(config.pipeline.profile_steps) < 1:
         out.append(f"config.pipeline.profile_steps must be >= 1 (training steps traced with "
                    f"pipeline.profile_dir), got {config.pipeline.profile_steps}")

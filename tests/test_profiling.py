@@ -51,13 +51,6 @@ def test_no_profile_dir_traces_nothing(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_profile_steps_below_one_is_a_config_error():
-    from panrecon_jax.validate import config_problems
-
-    problems = config_problems(make_config(**{"pipeline.profile_steps": 0}))
-    assert any("config.pipeline.profile_steps must be >= 1" in p for p in problems)
-
-
 def _scaled_sum(x):
     return jnp.sum(jnp.sin(x) * 3.0)
 

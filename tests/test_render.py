@@ -300,3 +300,31 @@ def test_label_heads_on_the_top_samples_drop_only_the_lightest_weight(field):
         if k == 4:
             assert dropped.max() > 1e-4  # k = 4 really dropped something on this field
             assert np.abs(np.asarray(top["semantic"]) - np.asarray(full["semantic"])).max() > 0
+
+
+def test_small_segments_of_a_view_are_left_unlabelled_and_the_rest_kept():
+    from panrecon_jax.geometry.views import drop_small_segments
+
+    thing = np.array([False, True, False, True])  # 1, 3 things; 2 stuff
+    sem = np.full((10, 10), 2)
+    ins = np.zeros((10, 10), int)
+    sem[:5, :5], ins[:5, :5] = 1, 7  # 25 px: instance 7 of class 1
+    sem[9, 9], ins[9, 9] = 1, 8  # 1 px: a speckle of another instance of class 1
+    sem[0, 9], ins[0, 9] = 3, 7  # 1 px: the same slot under another class is its own segment
+    sem[5:7, 9] = 0  # unlabelled pixels stay so
+    s2, i2 = drop_small_segments(sem, ins, thing, 0.02)  # segments under 2 px go
+    assert (s2[9, 9], i2[9, 9]) == (0, 0) and (s2[0, 9], i2[0, 9]) == (0, 0)
+    assert (s2[:5, :5] == 1).all() and (i2[:5, :5] == 7).all()
+    assert (s2[5:7, 9] == 0).all() and (s2[7:9, :] == 2).all()
+    # idempotent, and share 0 keeps everything
+    again = drop_small_segments(s2, i2, thing, 0.02)
+    np.testing.assert_array_equal(again[0], s2)
+    np.testing.assert_array_equal(again[1], i2)
+    same = drop_small_segments(sem, ins, thing, 0.0)
+    np.testing.assert_array_equal(same[0], sem)
+    # a stuff class's region is one segment however it is split: 2 px of class 2 in two
+    # places survive a 2 px threshold together
+    st, st_ins = np.full((10, 10), 3), np.full((10, 10), 5)
+    st[0, 0] = st[9, 9] = 2
+    st_ins[0, 0] = st_ins[9, 9] = 0
+    assert (drop_small_segments(st, st_ins, thing, 0.02)[0] == st).all()

@@ -261,6 +261,18 @@ def test_an_unknown_name_lists_the_allowed_names(setup, key, value):
     assert f"config.{key}={value!r} is not one of [" in err
 
 
+@pytest.mark.parametrize("key,value,expect", [
+    ("export.min_segment_share", 1.0, "min_segment_share=1.0: expected a share"),
+    ("export.min_segment_share", -0.1, "min_segment_share=-0.1: expected a share"),
+    ("pipeline.profile_steps", 0, "profile_steps must be >= 1")])
+def test_out_of_range_numbers_name_the_key(setup, key, value, expect):
+    config = setup[2]
+    group, name = key.split(".")
+    config[group][name] = value
+    err, _ = check(config)
+    assert expect in err
+
+
 def test_config_class_list_errors_name_each_entry(setup):
     config = setup[2]
     config.data.classes = ("chair|chair|thing|red", "wall|wall|stuf", "ok|ok|thing")

@@ -62,6 +62,25 @@ def panoptic_from_probs(semantic: np.ndarray, instance: np.ndarray | None,
     return sem.astype(np.int32), ins.astype(np.int32)
 
 
+def drop_small_segments(semantic: np.ndarray, instance: np.ndarray, thing_mask: np.ndarray,
+                        min_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """One view's labels int [H, W] without the segments covering < min_share of its pixels.
+
+    A segment is a (class, instance) pair, a stuff class's whole region; those below the
+    share become unlabelled (0, 0), the small-segment removal of 2D panoptic post-processing:
+    speckles of a class or an instance slot the field leaves here and there are not
+    objects. Idempotent; min_share <= 0 returns the labels unchanged.
+    """
+    sem, ins = np.asarray(semantic), np.asarray(instance)
+    if min_share <= 0 or sem.size == 0:
+        return sem, ins
+    thing = np.asarray(thing_mask, bool)
+    key = sem.astype(np.int64) << 32 | np.where(thing[sem], ins, 0).astype(np.int64)
+    _, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
+    small = (count < min_share * sem.size)[inverse.reshape(sem.shape)] & (sem > 0)
+    return np.where(small, 0, sem).astype(sem.dtype), np.where(small, 0, ins).astype(ins.dtype)
+
+
 @functools.lru_cache(maxsize=8)
 def _point_heads(spec: FieldSpec, labels: bool, dirs_from_grad: bool):
     def run(params, x_n, dirs_n):
@@ -105,15 +124,17 @@ def vertex_labels(params: dict, vertices: np.ndarray, norm: SceneNorm, field_cfg
 
 def label_images(params: dict, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
                  norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
-                 chunk: int = 4096,
-                 instance_class: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Volume-rendered view (as trained): rgb [H, W, 3], depth [H, W] m, semantic, instance."""
+                 chunk: int = 4096, instance_class: np.ndarray | None = None,
+                 min_segment_share: float = 0.0) -> dict[str, np.ndarray]:
+    """Volume-rendered view (as trained): rgb [H, W, 3], depth [H, W] m, semantic, instance
+    (segments below min_segment_share of the view unlabelled: drop_small_segments)."""
     out = model.render_image(params, K, c2w, height, width, norm, field_cfg,
                              labels=model.has_labels(params), chunk=chunk)
     res = {"rgb": np.clip(out["rgb"], 0, 1), "depth": out["depth"]}
     if "semantic" in out:
-        res["semantic"], res["instance"] = panoptic_from_probs(
-            out["semantic"], out["instance"], thing_mask, instance_class=instance_class)
+        res["semantic"], res["instance"] = drop_small_segments(*panoptic_from_probs(
+            out["semantic"], out["instance"], thing_mask, instance_class=instance_class),
+            thing_mask, min_segment_share)
     return res
 
 
@@ -381,11 +402,13 @@ def fill_depth_holes(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2
 
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
                       near_m: float = 0.05, n_steps: int = 96, chunk: int = 8192,
-                      instance_class: np.ndarray | None = None):
+                      instance_class: np.ndarray | None = None,
+                      min_segment_share: float = 0.0):
     """render_fn(K, c2w, H, W) for export: sphere-traced surface, heads queried at the hit.
 
     Depth is z-depth in metres (0 where no surface within the scene box); labels need a
-    labelled field (stage 2), otherwise only rgb and depth are returned.
+    labelled field (stage 2), otherwise only rgb and depth are returned; segments below
+    min_segment_share of the view are unlabelled (drop_small_segments).
     """
     spec = FieldSpec.from_config(field_cfg)
     labels = model.has_labels(params)
@@ -411,7 +434,9 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
                                            thing_mask, instance_class=instance_class)
             s_img, i_img = np.zeros(n, np.int32), np.zeros(n, np.int32)
             s_img[hit], i_img[hit] = sem, ins
-            out["semantic"], out["instance"] = s_img.reshape(height, width), i_img.reshape(height, width)
+            out["semantic"], out["instance"] = drop_small_segments(
+                s_img.reshape(height, width), i_img.reshape(height, width), thing_mask,
+                min_segment_share)
         return out
 
     return render
