@@ -20,7 +20,7 @@ TRAINING_STAGES = ("stage1", "stage2")
 
 def profile_root(config) -> Path | None:
     """The trace folder of the run, or None when profiling is off."""
-    root = str(config.pipeline.get("profile_dir", "") or "")
+    root = str(config.pipeline.profile_dir)
     return Path(root) if root else None
 
 
@@ -43,7 +43,7 @@ class StepWindow:
 
     def __init__(self, config, stage: int, first: int):
         root = profile_root(config)
-        self.steps = int(config.pipeline.get("profile_steps", 0)) if root is not None else 0
+        self.steps = int(config.pipeline.profile_steps) if root is not None else 0
         self.dir = None if root is None else root / f"stage{stage}"
         self.first, self.last = first, first + self.steps - 1
         self.name, self.active = f"stage{stage}_step", False
