@@ -1,6 +1,8 @@
 """Train step, batcher and loop on a tiny analytic box room (one compile per stage)."""
 
 import json
+import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -132,6 +134,43 @@ def test_resume_ends_where_an_uninterrupted_run_ends(stage1, room, tmp_path):
     loaded = loop.load_params(config, 1, tmp_path / "b")
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(loaded)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_stage1_checkpoints_of_either_optimiser_layout_resume(stage1, room, tmp_path):
+    """Stage 1's Adam state has no 'frozen' group (train.stage2_frozen's), as before that key
+    existed, so those checkpoints resume; the previous stop's code wrote an empty one, which
+    is ignored; a group that holds arrays must be there."""
+    import hashlib
+
+    from flax import serialization
+
+    config, _, _ = stage1
+    data, norm = room
+    whole = loop.train(config, 1, data, norm, tmp_path / "a", until_step=8, progress=False)
+
+    def rewrite(edit) -> Path:
+        loop.train(config, 1, data, norm, tmp_path / "b", until_step=5, progress=False)
+        ckpt = max((tmp_path / "b" / loop.CKPT_DIR).glob("*.state.msgpack"))
+        raw = serialization.msgpack_restore(ckpt.read_bytes())
+        edit(raw["opt_state"]["inner_states"])
+        blob = serialization.msgpack_serialize(raw)
+        ckpt.write_bytes(blob)
+        meta_path = tmp_path / "b" / loop.META
+        meta = json.loads(meta_path.read_text())
+        meta["sha256"][ckpt.name] = hashlib.sha256(blob).hexdigest()
+        meta_path.write_text(json.dumps(meta))
+        return ckpt
+
+    assert "frozen" not in serialization.to_state_dict(fresh_state(config).opt_state)[
+        "inner_states"]
+    rewrite(lambda inner: inner.update(frozen={"inner_state": {}}))
+    resumed = loop.train(config, 1, data, norm, tmp_path / "b", until_step=8, progress=False)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    shutil.rmtree(tmp_path / "b")
+    ckpt = rewrite(lambda inner: inner.pop("decoder"))  # a group with arrays is not filled in
+    with pytest.raises(ValueError, match=f"{ckpt.name}: checkpoint does not match"):
+        loop.train(config, 1, data, norm, tmp_path / "b", until_step=8, progress=False)
 
 
 def test_nan_stops_with_the_step_range_and_keeps_the_last_good_checkpoint(stage1, room,

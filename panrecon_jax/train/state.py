@@ -74,7 +74,8 @@ def make_optimizer(train_cfg, total_steps: int, *, geometry_scale: float = 1.0,
     tx = {g: optax.adam(optax.exponential_decay(lr, transition_steps=steps, decay_rate=final),
                         b1=0.9, b2=0.99, eps=1e-15)
           for g, lr in rates.items()}
-    tx["frozen"] = optax.set_to_zero()
+    if frozen:  # only then: the optimiser state of the other stages keeps its layout
+        tx["frozen"] = optax.set_to_zero()
     return optax.multi_transform(tx, lambda params: param_groups(params, frozen=frozen))
 
 
