@@ -103,13 +103,28 @@ def step_flops(config) -> float:
     return float(samples * per + eik)
 
 
+def step_inputs(config, stage: int, data, norm):
+    """(initial TrainState, DeviceData) of `stage`'s step on data: stage 2 takes labelled's
+    labels and continues a fresh stage-1 field, as the pipeline continues stage 1's."""
+    if stage == 2:
+        from panrecon_jax.config import class_registry
+
+        registry = class_registry(config)
+        dev = labelled(data, config).to_device(norm, thing_mask=registry.thing_mask(),
+                                               num_instances=int(config.field.max_instances))
+        params = loop.initial_params(config, 2, init_params=loop.initial_params(config, 1))
+    else:
+        dev = data.to_device(norm)
+        params = loop.initial_params(config, 1)
+    state = init_state(params, step_mod.optimizer_for(config, stage=stage), int(config.seed))
+    return state, dev
+
+
 def bench_step(config, data, norm, *, steps: int) -> dict:
     """Compile time and steady-state speed of the stage-1 step of `config`."""
     step_mod._build.cache_clear()
     fn = step_mod.make_train_step(config, stage=1)
-    dev = data.to_device(norm)
-    state = init_state(loop.initial_params(config, 1), step_mod.optimizer_for(config, stage=1),
-                       int(config.seed))
+    state, dev = step_inputs(config, 1, data, norm)
     t0 = time.perf_counter()
     state, m = fn(state, dev)
     jax.block_until_ready(m)
@@ -150,19 +165,12 @@ def labelled(data, config):
 def bench_stage2(data, norm, *, steps: int) -> dict:
     """Median seconds of the default stage-2 step with stage 1's geometry trained and fixed
     (train.stage2_frozen), the two timed in turn in this process (same load on both)."""
-    from panrecon_jax.config import class_registry
-
     fns, states, dev = {}, {}, None
     for frozen in (False, True):
         config = load_config(str(CONFIGS / "base.py"), {"train.stage2_frozen": frozen})
-        registry = class_registry(config)
-        if dev is None:
-            dev = labelled(data, config).to_device(
-                norm, thing_mask=registry.thing_mask(),
-                num_instances=int(config.field.max_instances))
-        params = loop.initial_params(config, 2, init_params=loop.initial_params(config, 1))
+        states[frozen], dev_of = step_inputs(config, 2, data, norm)
+        dev = dev if dev is not None else dev_of  # one copy of the frames for both steps
         fns[frozen] = step_mod.make_train_step(config, stage=2)
-        states[frozen] = init_state(params, step_mod.optimizer_for(config, stage=2), 0)
         for _ in range(2):  # compile + one warm step
             states[frozen], m = fns[frozen](states[frozen], dev)
             jax.block_until_ready(m)

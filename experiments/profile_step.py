@@ -7,12 +7,13 @@ Traces `--steps` steady-state steps of the stage-1 (or stage-2) step on bench_fi
 room, in the CPU default configuration or the fixed reference one (`--reference`:
 bench_field.REFERENCE), and sums the XLA ops' own time from the trace's Perfetto JSON.
 Each op is attributed through the compiled HLO's metadata to the project module whose line
-produced it (`field/hash_encoding.py`, `field/heads.py`, `field/render.py`, `train/losses.py`,
+produced it (`field/hash_encoding.py`, `field/heads.py`, `field/render.py`, `field/losses.py`,
 optax, ...) and to its pass: `forward`, `backward` (ops under JAX's `transpose`, the
 gradient of the loss) or `jvp` (the SDF's point gradient for normals and the eikonal, and
 its own backward). Keys: step_s (median of the traced steps, wall, trace on), ops_s (the
 summed op time per step; above step_s when ops run on both cores at once), by_module,
-by_pass, by_module_pass, top_ops: {name: seconds per step}, trace_dir. The trace itself
+by_pass, by_function_pass (module:function and pass), top_ops: {name: seconds per
+step}, trace_dir. The trace itself
 (`--trace_dir`, TensorBoard / XProf, or its perfetto_trace.json.gz in ui.perfetto.dev)
 holds the timeline. A pipeline run traces its stages with `--config.pipeline.profile_dir`.
 """
@@ -35,10 +36,9 @@ sys.path[:0] = [str(HERE), str(HERE.parent)]  # bench_field; panrecon_jax
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench_field import CONFIGS, REFERENCE, box_room, labelled  # noqa: E402
-from panrecon_jax.config import class_registry, load_config  # noqa: E402
-from panrecon_jax.train import loop, step as step_mod  # noqa: E402
-from panrecon_jax.train.state import init_state  # noqa: E402
+from bench_field import CONFIGS, REFERENCE, box_room, step_inputs  # noqa: E402
+from panrecon_jax.config import load_config  # noqa: E402
+from panrecon_jax.train import step as step_mod  # noqa: E402
 
 _META = re.compile(r'^\s*(?:ROOT )?%?([\w.\-]+) = .*?metadata=\{([^}]*)\}')
 _FIELD = re.compile(r'(\w+)=(?:"((?:[^"\\]|\\.)*)"|(\d+))')
@@ -128,18 +128,8 @@ def op_seconds(trace_json: Path, module: str) -> dict[str, float]:
 
 def _step_and_state(stage: int, reference: bool):
     config = load_config(str(CONFIGS / "base.py"), REFERENCE if reference else {})
-    data, norm = box_room()
-    if stage == 2:
-        registry = class_registry(config)
-        dev = labelled(data, config).to_device(norm, thing_mask=registry.thing_mask(),
-                                               num_instances=int(config.field.max_instances))
-        params = loop.initial_params(config, 2, init_params=loop.initial_params(config, 1))
-    else:
-        dev = data.to_device(norm)
-        params = loop.initial_params(config, 1)
-    fn = step_mod.make_train_step(config, stage=stage)
-    state = init_state(params, step_mod.optimizer_for(config, stage=stage), int(config.seed))
-    return fn, state, dev
+    state, dev = step_inputs(config, stage, *box_room())
+    return step_mod.make_train_step(config, stage=stage), state, dev
 
 
 def profile(*, stage: int = 1, reference: bool = False, steps: int = 5,

@@ -2,8 +2,8 @@
 
 With `pipeline.profile_dir` set, every stage the pipeline runs writes a trace under
 `<profile_dir>/<stage>/` (TensorBoard's profile plugin or XProf read the `.xplane.pb`; the
-`perfetto_trace.json.gz` beside it opens in ui.perfetto.dev, and
-`experiments/profile_summary.py` sums its events). A training stage traces a window of
+`perfetto_trace.json.gz` beside it opens in ui.perfetto.dev; `experiments/profile_step.py`
+traces one step alone and sums its ops by source). A training stage traces a window of
 `pipeline.profile_steps` steps after its first, compiling, step, each step annotated
 (`jax.profiler.StepTraceAnnotation`), so the trace holds steady-state steps and stays small;
 the other stages are traced whole. Only one trace can run at a time in a process, hence the
@@ -35,24 +35,25 @@ def stage_trace(config, stage: str):
 
 
 class StepWindow:
-    """Traces training steps first .. first + steps - 1 into <profile_dir>/stage<k>/.
+    """Traces training steps first .. first + steps - 1 into <profile_dir>/stage<k>/ (nothing
+    when profiling is off or not `enabled`).
 
     Call `step(n)` around each step's dispatch (a context: the step's annotation) and
     `done(n, out)` after it; `close()` ends a window a short run did not finish.
     """
 
-    def __init__(self, config, stage: int, first: int):
-        root = profile_root(config)
+    def __init__(self, config, stage: int, first: int, *, enabled: bool = True):
+        root = profile_root(config) if enabled else None
         self.steps = int(config.pipeline.profile_steps) if root is not None else 0
         self.dir = None if root is None else root / f"stage{stage}"
         self.first, self.last = first, first + self.steps - 1
         self.name, self.active = f"stage{stage}_step", False
 
     def step(self, n: int):
-        import jax
-
         if self.steps <= 0 or not self.first <= n <= self.last:
             return contextlib.nullcontext()
+        import jax
+
         if not self.active:
             jax.profiler.start_trace(str(self.dir), create_perfetto_trace=True)
             self.active = True

@@ -18,7 +18,6 @@ writes the metrics and checkpoints; the others wait for it at the resume and at 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -325,17 +324,16 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     bar = tqdm(total=total, initial=start, desc=f"stage {stage}", disable=not progress,
                dynamic_ncols=True)
     # steady-state steps only: the first step compiles (config.pipeline.profile_dir)
-    trace = profiling.StepWindow(config, stage, first=start + 2) if primary else None
+    trace = profiling.StepWindow(config, stage, first=start + 2, enabled=primary)
     try:
         for step in range(start + 1, end + 1):
             if step == nan_at:  # testing hook: the loss of this step is NaN
                 state = state._replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
             rays = (sample_batch_host(data, norm, host_batch_key(base_key, step - 1), batch)
                     if on_host else None)  # the rays the step would draw at state.step
-            with trace.step(step) if trace else contextlib.nullcontext():
+            with trace.step(step):
                 state, metrics = step_fn(state, device_data, rays)
-            if trace:
-                trace.done(step, metrics)
+            trace.done(step, metrics)
             window.append(metrics)
             if step == start + 1:  # the first call compiles: keep it out of rays/s
                 jax.block_until_ready(metrics)
@@ -371,8 +369,7 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                     t_ckpt = time.monotonic()
     finally:
         bar.close()
-        if trace:
-            trace.close()
+        trace.close()
     distributed.barrier(f"stage {stage} trained")  # the others wait for the last checkpoint
     return state.params
 
