@@ -6,7 +6,10 @@
 Reads the quality benchmark's workdirs (experiments/benchmark_quality.py): ours (graph, the
 defaults) is `<root>/<world>/<scene>_s<seed>/`; every other variant is one config switch,
 run by benchmark_quality.run_one into `<root>/variants/<variant>/<world>/<scene>_s<seed>/`
-(`--run` runs them, ours included, one after another; finished ones are skipped). Writes,
+(`--run` runs them, ours included, one after another; finished ones are skipped). No
+variant's switch reaches stage 1 or perception, so a new variant workdir starts from hard
+links to ours' finished stage-1 and perception outputs (`--no-share` trains them again):
+each variant costs its association, stage 2, export and eval only. Writes,
 as mean ± std over the seeds (benchmark_quality.summarize):
 - methods x PQ^s / mIoU / mCov per scene (the paper's Table "panoptic"): ours (graph),
   tracking, linear assignment (Panoptic Lifting), contrastive (PVLFF / Contrastive Lift) and
@@ -21,6 +24,8 @@ its orderings are "not measured", never guessed.
 
 import argparse
 import json
+import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -46,6 +51,9 @@ METHODS = (  # (run, label) rows of the methods table
     ("contrastive", "Contrastive (PVLFF / Contrastive Lift)"),
     ("gt_boxes", "GT boxes (REFERENCE: reads GT 3D boxes)"),
 )
+# stages no variant's switch reaches (association.*, field.feature_propagation act later)
+SHARED_STAGES = ("stage1", "perception")
+SHARED_FILES = ("scene_norm.json",)
 METHOD_KEYS = (("pq_s", "PQ^s"), ("miou", "mIoU"), ("mcov", "mCov"))
 ASSOCIATION = ((OURS, "Graph (ours)"), ("tracking", "Tracking"),
                ("linear_assignment", "Linear assignment"))
@@ -161,16 +169,45 @@ def markdown(table: dict, order: dict, world: str, seeds: list[int], missing: li
     return "\n".join(out)
 
 
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:  # another file system, or links not allowed
+        shutil.copy2(src, dst)
+
+
+def share_upstream(ours: Path, variant: Path) -> bool:
+    """Start a variant workdir from ours' finished stage 1 and perception (hard links;
+    workdir writes replace files, never edit them). Only when every shared stage of ours
+    has its marker and the variant has none of them yet; returns whether it shared."""
+    complete = all((ours / s / "stage.json").is_file() for s in SHARED_STAGES)
+    started = any((variant / s).exists() for s in SHARED_STAGES)
+    if not complete or started:
+        return False
+    variant.mkdir(parents=True, exist_ok=True)
+    for stage in SHARED_STAGES:
+        shutil.copytree(ours / stage, variant / stage, copy_function=_link_or_copy)
+    for name in SHARED_FILES:
+        if (ours / name).is_file():
+            _link_or_copy(str(ours / name), str(variant / name))
+    return True
+
+
 def run_missing(root: Path, world: str, scenes: list[str], seeds: list[int],
-                variants: list[str]) -> list[str]:
+                variants: list[str], *, share: bool = True) -> list[str]:
     """Run (or resume) each variant's benchmark workdirs with benchmark_quality.run_one
-    (ours: the benchmark's own workdirs, at the defaults)."""
+    (ours: the benchmark's own workdirs, at the defaults), ours first where it is named."""
     failures = []
-    for name in variants:
+    for name in sorted(variants, key=lambda v: v != OURS):
         extra = [f"--config.{k}={v}" for k, v in VARIANTS.get(name, {}).items()]
         base = root if name == OURS else root / "variants" / name
         for scene in scenes:
             for seed in seeds:
+                if share and name != OURS and share_upstream(
+                        workdir(root, world, OURS, scene, seed),
+                        workdir(root, world, name, scene, seed)):
+                    print(f"[{name} {scene} seed {seed}] stage 1 and perception shared "
+                          "with ours", flush=True)
                 try:
                     bq.run_one(scene, seed, world, base, extra)
                 except RuntimeError as e:
@@ -189,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                     "complete ones are skipped by their stage markers")
     ap.add_argument("--variants", default=",".join((OURS, *VARIANTS)),
                     help="what --run runs: ours and / or variant names")
+    ap.add_argument("--no-share", action="store_true", help="train each variant's stage 1 "
+                    "and perception again instead of linking ours'")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
@@ -200,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown scenes / variants {bad} (scenes {sorted(bq.SCENES)}, variants "
                  f"{sorted(VARIANTS)}), or no seeds")
     root = Path(a.root)
-    failures = run_missing(root, a.world, scenes, seeds, variants) if a.run else []
+    failures = (run_missing(root, a.world, scenes, seeds, variants, share=not a.no_share)
+                if a.run else [])
     table, missing = gather(root, a.world, scenes, seeds)
     order = {scene: orderings(runs) for scene, runs in table.items()}
     result = {"world": a.world, "seeds": seeds, "variants": VARIANTS, "table": table,

@@ -90,3 +90,42 @@ def test_run_calls_benchmark_run_one_per_variant(tmp_path, monkeypatch, capsys):
     assert pt.workdir(tmp_path, "honest", "neither", "room", 1) == \
         fake_run_one("room", 1, "honest", tmp_path / "variants" / "neither", [])
     assert "Missing runs (8)" in capsys.readouterr().out
+
+
+def _finished_upstream(wdir: Path) -> None:
+    for stage in pt.SHARED_STAGES:
+        (wdir / stage).mkdir(parents=True)
+        (wdir / stage / "out.npz").write_bytes(stage.encode())
+        (wdir / stage / "stage.json").write_text("{}")
+    (wdir / "scene_norm.json").write_text("{}")
+
+
+def test_variants_start_from_ours_stage1_and_perception(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_run_one(scene, seed, world, root, extra):
+        wdir = root / world / f"{scene}_s{seed}"
+        seen.append({s: (wdir / s / "out.npz").read_bytes() for s in pt.SHARED_STAGES
+                     if (wdir / s / "out.npz").is_file()})
+        return wdir
+
+    monkeypatch.setattr(pt.bq, "run_one", fake_run_one)
+    ours = pt.workdir(tmp_path, "honest", "ours", "room", 0)
+    _finished_upstream(ours)
+    assert pt.main(["--root", str(tmp_path), "--seeds", "0", "--scenes", "room", "--run",
+                    "--variants", "tracking,ours"]) == 0
+    assert seen == [{"stage1": b"stage1", "perception": b"perception"}] * 2  # ours ran first
+    linked = pt.workdir(tmp_path, "honest", "tracking", "room", 0)
+    assert (linked / "stage1" / "out.npz").stat().st_ino == (ours / "stage1" / "out.npz").stat().st_ino
+    assert (linked / "perception" / "stage.json").is_file() and (linked / "scene_norm.json").is_file()
+
+
+def test_unfinished_or_started_workdirs_are_not_shared(tmp_path):
+    ours, variant = tmp_path / "ours", tmp_path / "variant"
+    _finished_upstream(ours)
+    (ours / "perception" / "stage.json").unlink()  # ours' perception did not finish
+    assert pt.share_upstream(ours, variant) is False and not variant.exists()
+    (ours / "perception" / "stage.json").write_text("{}")
+    (variant / "stage1").mkdir(parents=True)  # the variant trained its own stage 1 already
+    assert pt.share_upstream(ours, variant) is False
+    assert not (variant / "perception").exists()
