@@ -37,7 +37,9 @@ import benchmark_quality as bq  # noqa: E402
 
 OURS = "ours"  # the benchmark's own runs at the defaults (graph association)
 VARIANTS = {  # variant -> config overrides (one switch each)
-    "tracking": {"association.method": "tracking"},
+    # frame-to-frame tracking leaves one 3D instance per broken track (175 on the room's
+    # seed 0), more than the 64 slots of the default instance head: it gets 512 slots
+    "tracking": {"association.method": "tracking", "field.max_instances": 512},
     "linear_assignment": {"association.method": "linear_assignment"},
     "contrastive": {"association.method": "contrastive"},
     "gt_boxes": {"association.method": "gt_boxes"},
