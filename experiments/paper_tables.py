@@ -40,7 +40,11 @@ VARIANTS = {  # variant -> config overrides (one switch each)
     # frame-to-frame tracking leaves one 3D instance per broken track (175 on the room's
     # seed 0), more than the 64 slots of the default instance head: it gets 512 slots
     "tracking": {"association.method": "tracking", "field.max_instances": 512},
-    "linear_assignment": {"association.method": "linear_assignment"},
+    # Panoptic Lifting's own fusion (class and slot by independent argmaxes): the consistent
+    # fusion gives a thing pixel whose class no slot has the best slot's class, and the
+    # short-trained head's few slots (3 of 64 on the room's seed 0) then relabel most things
+    "linear_assignment": {"association.method": "linear_assignment",
+                          "export.consistent_panoptic": False},
     "contrastive": {"association.method": "contrastive"},
     "gt_boxes": {"association.method": "gt_boxes"},
     "no_correction": {"association.class_vote": False},
