@@ -40,12 +40,14 @@ VARIANTS = {  # variant -> config overrides (one switch each)
     # frame-to-frame tracking leaves one 3D instance per broken track (175 on the room's
     # seed 0), more than the 64 slots of the default instance head: it gets 512 slots
     "tracking": {"association.method": "tracking", "field.max_instances": 512},
-    # Panoptic Lifting's own fusion (class and slot by independent argmaxes): the consistent
-    # fusion gives a thing pixel whose class no slot has the best slot's class, and the
-    # short-trained head's few slots (3 of 64 on the room's seed 0) then relabel most things
+    # the per-frame baselines fuse as their papers do (class from the semantic head, the
+    # instance from the instance head, independently): the consistent fusion gives a thing
+    # pixel whose class no instance has the best instance's class, and their few instances
+    # (3 slots of 64 in use, 6 HDBSCAN clusters on the room's seed 0) then relabel most
+    # thing pixels (mIoU 31.5 and 44.6 against 81.1 and 81.2 with their own fusion)
     "linear_assignment": {"association.method": "linear_assignment",
                           "export.consistent_panoptic": False},
-    "contrastive": {"association.method": "contrastive"},
+    "contrastive": {"association.method": "contrastive", "export.consistent_panoptic": False},
     "gt_boxes": {"association.method": "gt_boxes"},
     "no_correction": {"association.class_vote": False},
     "no_propagation": {"field.feature_propagation": False},
