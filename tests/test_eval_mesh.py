@@ -6,7 +6,7 @@ import trimesh
 
 from conftest import REDKITCHEN
 from panrecon_jax.evaluation.labels3d import mesh_label_metrics
-from panrecon_jax.evaluation.mesh import mesh_metrics, observed_mask
+from panrecon_jax.evaluation.mesh import mesh_metrics, observed_mask, surface_distance
 
 # one camera at the origin looking down +z, 128x128 px, sees |x|, |y| < 0.64 z
 K = np.array([[[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]]])
@@ -23,13 +23,42 @@ def plane(z, x0=0.0, size=1.0):
 def test_mesh_against_itself_is_zero_and_against_a_shifted_copy_is_the_shift():
     kw = dict(K=K, c2w=C2W, depth=DEPTH, n_samples=40_000, seed=3)
     same = mesh_metrics(plane(2.0), plane(2.0), **kw)
-    assert same["acc_cm"] == 0 and same["comp_cm"] == 0 and same["fscore_5cm"] == 1.0
+    assert same["chamfer_l1_cm"] < 1e-6 and same["fscore_5cm"] == 1.0
     shifted = mesh_metrics(plane(1.98), plane(2.0), **kw)  # 2 cm towards the camera
     for key in ("acc_cm", "comp_cm", "chamfer_l1_cm"):
         assert shifted[key] == pytest.approx(2.0, abs=0.05)
     assert shifted["fscore_5cm"] == 1.0
     far = mesh_metrics(plane(1.94), plane(2.0), **kw)  # 6 cm: beyond the 5 cm threshold
     assert far["fscore_5cm"] == 0.0 and far["precision"] == 0.0
+
+
+def test_scores_do_not_depend_on_the_sample_spacing():
+    """Each sample's distance is to the other surface: a perfect mesh of its own
+    triangulation (so other samples) scores 0 at any sample count; distances between the
+    two sample sets were the samples' spacing (about 3 cm at 500 points on 1.44 m^2)."""
+    gt = plane(2.0, size=1.2)  # the camera sees |x|, |y| < 1.28 at z = 2
+    pred = gt.subdivide().subdivide()  # the same surface, other triangles, other samples
+    kw = dict(K=K, c2w=C2W, depth=DEPTH, seed=1)
+    for n in (500, 20_000):
+        m = mesh_metrics(pred, gt, n_samples=n, **kw)
+        assert m["chamfer_l1_cm"] < 1e-6 and m["fscore_5cm"] == 1.0
+    pts = trimesh.sample.sample_surface(pred, 500, seed=7)[0]
+    gap = np.min(np.linalg.norm(pts[:, None] - trimesh.sample.sample_surface(
+        gt, 500, seed=1)[0][None], axis=2), axis=1)
+    assert gap.mean() > 0.01  # what the sample-to-sample distance would have counted
+
+
+def test_surface_distance_is_the_exact_point_to_triangle_distance():
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(300, 3)) * 0.7
+    tri = np.asarray(sphere.triangles)
+    brute = np.stack([np.linalg.norm(trimesh.triangles.closest_point(
+        tri, np.repeat(p[None], len(tri), 0)) - p, axis=1).min() for p in pts])
+    np.testing.assert_allclose(surface_distance(pts, sphere, candidates=16), brute, atol=1e-9)
+    shifted = plane(2.03)
+    d = surface_distance(trimesh.sample.sample_surface(shifted, 200, seed=0)[0], plane(2.0))
+    np.testing.assert_allclose(d, 0.03, atol=1e-9)
 
 
 def test_culling_drops_occluded_and_out_of_view_geometry():

@@ -1,10 +1,13 @@
 """Mesh geometry metrics: Acc, Comp, Chamfer-L1 (cm) and F-score, on the observed region.
 
-Points are sampled uniformly on both surfaces (trimesh, the same seed for both, so a mesh
-scored against itself gives exactly 0) and both sets are culled to what the cameras saw:
-a point counts if some frame has it in front of the camera, inside the image, and not
+Points are sampled uniformly on both surfaces (trimesh) and culled to what the cameras
+saw: a point counts if some frame has it in front of the camera, inside the image, and not
 behind the observed depth (z <= depth + margin at its pixel; pixels without depth see
-nothing). Distances are nearest neighbours between the culled sets (scipy cKDTree).
+nothing). Each point's distance is to the other mesh's surface, not to the other side's
+samples (`surface_distance`): between two sample sets a perfect mesh of the street's
+41,570 m^2 scored Chamfer-L1 22.7 cm and F@5cm 0.04 against itself at 200k samples (the
+room's 170 m^2: 1.4 cm), so the samples' spacing, not the geometry, set the number
+(docs/metrics.md).
 """
 
 from __future__ import annotations
@@ -68,14 +71,44 @@ def _sample(mesh: trimesh.Trimesh, n: int, seed: int, name: str) -> np.ndarray:
     return np.asarray(pts, np.float64)
 
 
-def point_metrics(pred_pts: np.ndarray, gt_pts: np.ndarray, *, threshold_m: float = 0.05) -> dict:
-    """Acc / Comp / Chamfer-L1 (cm), precision, recall, F-score of two point sets [P, 3] (m)."""
-    if len(pred_pts) == 0 or len(gt_pts) == 0:
-        raise ValueError(f"need points on both sides, got {len(pred_pts)} predicted and "
-                         f"{len(gt_pts)} GT points (after culling)")
-    d_pred, _ = cKDTree(gt_pts).query(pred_pts, workers=1)
-    d_gt, _ = cKDTree(pred_pts).query(gt_pts, workers=1)
-    acc, comp = float(d_pred.mean()), float(d_gt.mean())
+def surface_distance(points: np.ndarray, mesh: trimesh.Trimesh, *, candidates: int = 8,
+                     min_index: int = 100_000, seed: int = 0, chunk: int = 1 << 18) -> np.ndarray:
+    """float64 [P]: distance (m) from each point [P, 3] to the surface of `mesh`.
+
+    Exact point-to-triangle distances (trimesh.triangles.closest_point) to the faces of the
+    `candidates` nearest points of an index of the mesh (every face's centroid, and
+    max(faces, min_index) area-uniform samples, so a few large faces are found too); at
+    most the distance to the nearest index point.
+    """
+    points = np.asarray(points, np.float64)
+    if len(points) == 0:
+        return np.zeros(0)
+    faces = np.asarray(mesh.faces)
+    samples, sample_face = trimesh.sample.sample_surface(mesh, max(len(faces), min_index),
+                                                         seed=seed)
+    index_pts = np.concatenate([np.asarray(mesh.triangles_center), samples])
+    index_face = np.concatenate([np.arange(len(faces)), sample_face])
+    tree = cKDTree(index_pts)
+    tri = np.asarray(mesh.triangles, np.float64)
+    k = int(min(candidates, len(index_pts)))
+    out = np.empty(len(points))
+    for start in range(0, len(points), chunk):
+        p = points[start:start + chunk]
+        _, nn = tree.query(p, k=k, workers=1)
+        cand = index_face[np.asarray(nn).reshape(len(p), k)]  # [n, k] face ids
+        q = np.repeat(p, k, axis=0)
+        foot = trimesh.triangles.closest_point(tri[cand.reshape(-1)], q)
+        out[start:start + len(p)] = np.linalg.norm(foot - q, axis=1).reshape(len(p), k).min(1)
+    return out
+
+
+def distance_metrics(d_pred: np.ndarray, d_gt: np.ndarray, *, threshold_m: float = 0.05) -> dict:
+    """Acc / Comp / Chamfer-L1 (cm), precision, recall, F-score from the distances (m) of
+    the predicted points to GT [P] and of the GT points to the prediction [G]."""
+    if len(d_pred) == 0 or len(d_gt) == 0:
+        raise ValueError(f"need points on both sides, got {len(d_pred)} predicted and "
+                         f"{len(d_gt)} GT points (after culling)")
+    acc, comp = float(np.mean(d_pred)), float(np.mean(d_gt))
     precision = float((d_pred < threshold_m).mean())
     recall = float((d_gt < threshold_m).mean())
     f = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
@@ -97,6 +130,7 @@ def mesh_metrics(pred_mesh: trimesh.Trimesh, gt_mesh: trimesh.Trimesh, *, K: np.
     if cull:
         pred = pred[observed_mask(pred, K=K, c2w=c2w, depth=depth, margin_m=cull_margin_m)]
         gt = gt[observed_mask(gt, K=K, c2w=c2w, depth=depth, margin_m=cull_margin_m)]
-    out = point_metrics(pred, gt, threshold_m=threshold_m)
+    out = distance_metrics(surface_distance(pred, gt_mesh, seed=seed),
+                           surface_distance(gt, pred_mesh, seed=seed), threshold_m=threshold_m)
     out.update(num_pred_points=int(len(pred)), num_gt_points=int(len(gt)))
     return out
