@@ -302,6 +302,35 @@ def test_label_heads_on_the_top_samples_drop_only_the_lightest_weight(field):
             assert np.abs(np.asarray(top["semantic"]) - np.asarray(full["semantic"])).max() > 0
 
 
+def test_gradient_and_colour_on_the_top_samples_move_colour_by_the_dropped_weight(field):
+    """grad_samples = k takes the SDF gradient and the colour at a ray's k heaviest samples:
+    depth and weights are unchanged, the gradient is the full one at those samples, and the
+    colour (scaled back to the ray's opacity) moves by at most the dropped weight mass."""
+    spec, params, _ = field
+    spec = dataclasses.replace(spec, label_samples=0)
+    rng = np.random.default_rng(12)
+    o = jnp.asarray(rng.uniform(-0.3, 0.3, (CHUNK, 3)), jnp.float32)
+    d = rng.normal(size=(CHUNK, 3))
+    d = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True) * 0.3, jnp.float32)
+    rays = Rays(o, d, jnp.asarray(rng.uniform(0.5, 2.0, CHUNK), jnp.float32), jnp.float32(2.0))
+    render_fn = jax.jit(lambda p, sp: model.render_rays(p, rays, None, sp), static_argnums=1)
+    full = render_fn(params, dataclasses.replace(spec, grad_samples=0))
+    n_samples = full["weights"].shape[1]
+    k = 4
+    top = render_fn(params, dataclasses.replace(spec, grad_samples=k))
+    for key in ("depth", "acc", "weights", "sdf"):
+        np.testing.assert_allclose(top[key], full[key], rtol=1e-5, atol=1e-6, err_msg=key)
+    order = np.argsort(-np.asarray(full["weights"]), axis=1, kind="stable")[:, :k]
+    assert top["grad"].shape == (CHUNK, k, 3) and full["grad"].shape == (CHUNK, n_samples, 3)
+    np.testing.assert_allclose(top["grad"], np.take_along_axis(
+        np.asarray(full["grad"]), order[..., None], axis=1), rtol=1e-4, atol=1e-5)
+    w = np.sort(np.asarray(full["weights"]), axis=1)
+    dropped = w[:, :-k].sum(axis=1)
+    assert dropped.max() > 1e-4  # k = 4 really dropped something on this field
+    err = np.abs(np.asarray(top["rgb"]) - np.asarray(full["rgb"])).max(axis=1)
+    assert np.all(err <= dropped + 1e-5) and err.max() > 0
+
+
 def test_small_segments_of_a_view_are_left_unlabelled_and_the_rest_kept():
     from panrecon_jax.geometry.views import drop_small_segments
 

@@ -76,6 +76,7 @@ class FieldSpec:
     semantic_feature_grad: float = 1.0
     background: str = "none"  # none | sky: rays that hit nothing take a learned colour of their direction
     label_samples: int = 0  # label heads at the top-k weighted samples of a ray (0 = all)
+    grad_samples: int = 0  # SDF gradient (normals, eikonal) and colour at the top-k (0 = all)
 
     @classmethod
     def from_config(cls, cfg) -> "FieldSpec":
@@ -101,7 +102,8 @@ class FieldSpec:
                 semantic_feature_grad=(float(cfg.semantic_feature_grad)
                                        if bool(cfg.feature_propagation) else 1.0),
                 background=str(cfg.background),
-                label_samples=int(cfg.label_samples))
+                label_samples=int(cfg.label_samples),
+                grad_samples=int(cfg.grad_samples))
         except (AttributeError, KeyError) as e:
             raise ValueError(f"config.field is missing a key: {e}") from None
 
@@ -332,6 +334,39 @@ def _label_top(spec: FieldSpec, labels: bool) -> bool:
     return labels and 0 < spec.label_samples < sp.n_band + sp.n_uniform + sp.n_importance
 
 
+def _grad_top(spec: FieldSpec) -> bool:
+    """Whether the SDF gradient and the colour run only at each ray's grad_samples heaviest
+    samples: the point-derivative passes dominate the step (docs/method.md)."""
+    sp = spec.sampling
+    return 0 < spec.grad_samples < sp.n_band + sp.n_uniform + sp.n_importance
+
+
+def _sdf_at(params: dict, spec: FieldSpec, labels: bool):
+    """query_at(x, dirs) for _at_samples: the SDF alone (with the label heads if labels)."""
+    def at(x, _):
+        s, _, psi_g = _geometry(params, x, spec)
+        out = {"sdf": s}
+        if labels:
+            out.update(label_heads(params, x, spec, psi_g=psi_g))
+        return out
+    return at
+
+
+def _shade_top(params: dict, rays: Rays, t: jax.Array, w: jax.Array, acc: jax.Array,
+               spec: FieldSpec) -> dict:
+    """rgb [R, 3], normal [R, 3] and grad [R, K, 3] from the K = grad_samples heaviest
+    samples of weights w [R, S]: the colour is their composite scaled (detached) to the
+    ray's whole opacity acc [R], so dropping the light samples does not darken it."""
+    _, top = jax.lax.top_k(jax.lax.stop_gradient(w), spec.grad_samples)
+    w_top = jnp.take_along_axis(w, top, axis=-1)
+    q = _at_samples(lambda x, d: query(params, x, d, spec), rays,
+                    jnp.take_along_axis(t, top, axis=-1))
+    kept = jax.lax.stop_gradient(acc / jnp.maximum(jnp.sum(w_top, axis=-1), 1e-6))
+    normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True), 1e-6)
+    return {"rgb": render.composite(w_top, q["rgb"]) * kept[:, None],
+            "normal": render.composite(w_top, normal), "grad": q["grad"]}
+
+
 def _composite_labels(params: dict, rays: Rays, t: jax.Array, w: jax.Array, q: dict,
                       spec: FieldSpec) -> dict:
     """semantic [R, C + 1], instance [R, I] (softmax, composited with DETACHED weights w
@@ -357,25 +392,35 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
     Returns per ray: depth [R] metres z-depth, rgb [R, 3], acc [R] (opacity), normal [R, 3]
     (composited unit normal, normalised frame = world axes); with labels semantic [R, C + 1]
     and instance [R, I] (composited softmax probabilities, DETACHED weights) and feature [R, D].
-    Per sample: t [R, S] metres, weights [R, S], sdf [R, S] (normalised), grad [R, S, 3].
+    Per sample: t [R, S] metres, weights [R, S], sdf [R, S] (normalised); grad [R, K, 3] at
+    the K = grad_samples heaviest samples (all S when grad_samples is 0).
     """
     spec = FieldSpec.from_config(field_cfg)
     heads_everywhere = labels and not _label_top(spec, labels)
     xi = render.inv_s(params["xi"]["s0"])
-    t, q = _samples_and_query(rays, key if train else None, spec, xi,
-                              lambda t: _query_rays(params, rays, t, spec, heads_everywhere))
+    if _grad_top(spec):
+        query_at = lambda t: _at_samples(_sdf_at(params, spec, heads_everywhere), rays, t)
+    else:
+        query_at = lambda t: _query_rays(params, rays, t, spec, heads_everywhere)
+    t, q = _samples_and_query(rays, key if train else None, spec, xi, query_at)
     w = render.weights_from_alpha(render.neus_alpha(q["sdf"], xi))
-    normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True), 1e-6)
     acc = jnp.sum(w, axis=-1)
-    rgb = render.composite(w, q["rgb"])
+    if _grad_top(spec):
+        shaded = _shade_top(params, rays, t, w, acc, spec)
+    else:
+        normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True),
+                                         1e-6)
+        shaded = {"rgb": render.composite(w, q["rgb"]), "normal": render.composite(w, normal),
+                  "grad": q["grad"]}
+    rgb = shaded["rgb"]
     if "sky" in params:
         rgb = rgb + (1.0 - acc)[:, None] * sky_color(params, rays.direction, spec)
     out = {
         "depth": render.composite_scalar(w, render.interval_midpoints(t)),
         "rgb": rgb,
         "acc": acc,
-        "normal": render.composite(w, normal),
-        "t": t, "weights": w, "sdf": q["sdf"], "grad": q["grad"],
+        "normal": shaded["normal"],
+        "t": t, "weights": w, "sdf": q["sdf"], "grad": shaded["grad"],
     }
     if labels:
         out.update(_composite_labels(params, rays, t, w, q, spec))
@@ -389,17 +434,11 @@ def render_label_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg
     no colour), so a step that trains only the label branches skips the geometry's
     backward passes (train.stage2_frozen). Also returns depth [R] metres and weights [R, S]."""
     spec = FieldSpec.from_config(field_cfg)
-    fixed = jax.lax.stop_gradient({k: params[k] for k in ("grid", "sdf", "xi")})
-    fixed["grid"] = {"geometry": fixed["grid"]["geometry"]}
-    heads_everywhere = not _label_top(spec, True)
-
-    def query_at(t):
-        def at(x, _):
-            out = {"sdf": _geometry(fixed, x, spec)[0]}
-            if heads_everywhere:
-                out.update(label_heads(params, x, spec))
-            return out
-        return _at_samples(at, rays, t)
+    fixed = jax.lax.stop_gradient({k: params[k] for k in ("sdf", "xi")})
+    geometry = jax.lax.stop_gradient(params["grid"]["geometry"])
+    frozen = {**params, **fixed, "grid": {**params["grid"], "geometry": geometry}}
+    at = _sdf_at(frozen, spec, labels=not _label_top(spec, True))
+    query_at = lambda t: _at_samples(at, rays, t)
 
     xi = render.inv_s(fixed["xi"]["s0"])
     t, q = _samples_and_query(rays, key if train else None, spec, xi, query_at)

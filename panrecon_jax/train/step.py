@@ -205,7 +205,7 @@ def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
     terms["sdf_near"], terms["sdf_far"] = losses.sdf_loss(
         sdf=out["sdf"] * rays.scale, b=b, mask=sample_mask, tau=spec.sdf_tau_m,
         beta=spec.sdf_beta)
-    eik = losses.eikonal(grad=out["grad"], mask=jnp.ones_like(out["sdf"]))
+    eik = losses.eikonal(grad=out["grad"], mask=jnp.ones(out["grad"].shape[:-1]))
     if spec.eikonal_samples:
         x = jax.random.uniform(k_eik, (spec.eikonal_samples, 3), jnp.float32, -1.0, 1.0)
         _, g = sdf_and_grad(params, x, spec.field)
