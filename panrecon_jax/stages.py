@@ -87,6 +87,24 @@ def _mesh_of(r, params) -> "trimesh.Trimesh":  # noqa: F821
                         block=int(g.block), margin=float(g.coarse_margin), params=params)
 
 
+def _mesh_voxel_m(r) -> float:
+    """Edge of a marching-cubes cell of _mesh_of, metres."""
+    g = r.config.geometry
+    extent = float((r.norm.bounds_max - r.norm.bounds_min).max())
+    return extent * (1.0 + 2.0 * float(g.box_pad_frac)) / int(g.mesh_resolution)
+
+
+def _trace_guide(r, vertices: np.ndarray, faces: np.ndarray):
+    """The renders' TraceGuide from the field's own mesh (None: export.trace_start_voxels 0)."""
+    from panrecon_jax.geometry.views import TraceGuide
+
+    voxels = float(r.config.export.trace_start_voxels)
+    if voxels <= 0:
+        return None
+    return TraceGuide(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
+                      voxels * _mesh_voxel_m(r))
+
+
 @functools.lru_cache(maxsize=4)
 def _sdf_fn(spec):
     """sdf(params, x_n) with the spec bound: one object per spec, so meshing compiles once."""
@@ -272,7 +290,8 @@ def run_export(r) -> None:
     views = {"K": test.K, "c2w": test.c2w, "names": test.names, "height": test.height,
              "width": test.width, "depth_range": _depth_range(test)}
     render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic,
-                                  min_segment_share=float(r.config.export.min_segment_share))
+                                  min_segment_share=float(r.config.export.min_segment_share),
+                                  guide=_trace_guide(r, mesh.vertices, mesh.faces))
     summary = write_exports(
         r.dir, r.classes, r.config.export,
         mesh={"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
@@ -381,13 +400,14 @@ def _depth_range(scene) -> tuple[float, float]:
 
 
 # ---- eval -------------------------------------------------------------------------------
-def _view_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
+def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dict]:
     """Per view 'rgb', 'semantic', 'instance' from the final field, as config.eval.render.
 
     Surface renders reuse the export's render of a view where it wrote one (the held-out
     path views); other views (off-path) are traced here. Every view's labels lose their
     segments below config.export.min_segment_share, as the export's renders do (idempotent,
     so a render the export wrote before the key existed is scored as one written now).
+    mesh: the exported mesh (trimesh), the traced views' TraceGuide as in the export.
     """
     from panrecon_jax.geometry.views import drop_small_segments, label_images, surface_render_fn
 
@@ -404,8 +424,10 @@ def _view_predictions(r, params, test, thing: np.ndarray) -> list[dict]:
     for i, name in enumerate(tqdm(test.names, desc="eval views", leave=False)):
         pred = _read_test_render(r.path("export", "renders"), name, test.height, test.width)
         if pred is None:  # export skipped, scaled, or files removed: trace the view here
+            guide = None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces)
             render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing,
-                                                       instance_class=_instance_class(r))
+                                                       instance_class=_instance_class(r),
+                                                       guide=guide)
             pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
         if "semantic" in pred:
             pred["semantic"], pred["instance"] = drop_small_segments(
@@ -482,7 +504,7 @@ def run_eval(r) -> None:
     test = _test_scene(r)
     comparisons = {}
     if test.num_frames and test.has_labels:
-        preds = _view_predictions(r, params, test, thing)
+        preds = _view_predictions(r, params, test, thing, mesh)
         scores, gt = _view_scores(r, preds, test, protocol)
         metrics.update({k: scores[k] for k in VIEW_KEYS})
         details.update(pq_th=scores["pq_th"], pq_st=scores["pq_st"], per_class=scores["per_class"])
@@ -493,7 +515,7 @@ def run_eval(r) -> None:
                  "instance": preds[k]["instance"]})
     off = r.scene.offpath
     if off is not None and off.num_frames and off.has_labels:
-        preds = _view_predictions(r, params, off, thing)
+        preds = _view_predictions(r, params, off, thing, mesh)
         scores, _ = _view_scores(r, preds, off, protocol)
         metrics.update({f"offpath_{k}": scores[k] for k in VIEW_KEYS})
     if r.scene.gt_mesh is not None and r.scene.classes is not None:

@@ -174,3 +174,43 @@ def test_surface_renders_paint_the_sky_where_rays_miss():
     dirs = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1) @ c2w[:3, :3].T
     sky = np.asarray(model.sky_color(params, jnp.asarray(dirs[miss], jnp.float32), spec))
     np.testing.assert_allclose(out["rgb"][miss], sky, atol=1e-6)
+
+
+def test_a_mesh_guided_trace_finds_the_same_surface_from_just_in_front_of_it():
+    """TraceGuide starts each ray margin_m before the mesh's raster depth: with the field's
+    own surface as the mesh the hits and depths are the unguided ones; a mesh behind that
+    surface would start the march past it (so the start is really used)."""
+    import dataclasses
+
+    from panrecon_jax.config import load_config
+    from panrecon_jax.data.scene import SceneNorm
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import TraceGuide, surface_render_fn
+    from tests.conftest import REPO
+
+    cfg = load_config(str(REPO / "configs" / "smoke.py"))
+    spec = dataclasses.replace(model.FieldSpec.from_config(cfg.field), sdf_hidden=128)
+    norm = SceneNorm(np.zeros(3), 10.0, -np.full(3, 10.0), np.full(3, 10.0))
+    params = model.init_field(jax.random.PRNGKey(1), spec, ground_plane=(0.0, 0.0, 1.0, 0.0))
+    h, w, f = 12, 16, 15.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # level, along +x
+    c2w[2, 3] = 1.5
+
+    def quad(z):  # a 40 x 80 m rectangle ahead of the camera at height z m, two triangles
+        v = np.array([[1, -40, z], [41, -40, z], [41, 40, z], [1, 40, z]], float)
+        return v, np.array([[0, 1, 2], [0, 2, 3]])
+
+    render = lambda guide: surface_render_fn(params, norm, spec, np.zeros(1, bool), chunk=64,
+                                             guide=guide)(K, c2w, h, w)
+    plain = render(None)
+    floor = plain["depth"] > 0
+    assert floor[-2:].all() and not floor[: h // 2].any()
+    guided = render(TraceGuide(*quad(0.0), margin_m=0.1))
+    np.testing.assert_array_equal(guided["depth"] > 0, floor)
+    np.testing.assert_allclose(guided["depth"], plain["depth"], atol=2e-3)
+    start = TraceGuide(*quad(0.0), margin_m=0.1).start_m(K, c2w, h, w, 0.05).reshape(h, w)
+    assert np.all(start[floor] > 0.05) and np.all(start[floor] < plain["depth"][floor])
+    past = render(TraceGuide(*quad(-1.0), margin_m=0.1))  # starts below the floor
+    assert np.abs(past["depth"] - plain["depth"])[floor].max() > 0.1

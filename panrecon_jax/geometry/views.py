@@ -171,15 +171,17 @@ def _in_chunks(fn, idx: np.ndarray, chunk: int, *rows):
 
 def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndarray,
                near: float, far: np.ndarray, *, n_steps: int = 96, round_steps: int = 12,
-               chunk: int = 8192, tol: float = 1e-5,
-               stop: np.ndarray | None = None) -> SurfaceHits:
+               chunk: int = 8192, tol: float = 1e-5, stop: np.ndarray | None = None,
+               start: np.ndarray | None = None) -> SurfaceHits:
     """First surface of the field along rays (normalised origins, dirs float [R, 3], far [R]).
 
     The same march as geometry.surface.trace_surface with n_steps, but run in rounds of
     round_steps on the rays still marching only (host-side compaction): converged rays stop
     costing SDF queries, which is most of them after a few rounds. stop float [R] <= far:
     the march ends there (no surface beyond, e.g. near_surface_end), its steps still those
-    of [near, far], so it finds what the full march finds before stop. Host arrays.
+    of [near, far], so it finds what the full march finds before stop. start float [R] >=
+    near: the march begins there (no surface before it, e.g. a mesh raster's depth less a
+    margin), its smallest step still that of [near, far]. Host arrays.
     """
     init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
     origins = np.asarray(origins, np.float32)
@@ -187,6 +189,8 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     far = np.asarray(far, np.float32)
     near_a = np.full(len(origins), near, np.float32)
     min_step = np.asarray(default_min_step(near_a, far, n_steps), np.float32)
+    if start is not None:
+        near_a = np.clip(np.asarray(start, np.float32), near_a, far)
     miss_t = far
     if stop is not None:
         far = np.minimum(np.asarray(stop, np.float32), far)  # the march's end from here on
@@ -355,13 +359,14 @@ def _sky_free_stop(params: dict, spec: FieldSpec, empty: EmptySpace, origin: np.
 
 def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
                  uv: np.ndarray, *, near_m: float = 0.05, n_steps: int = 96,
-                 chunk: int = 8192,
-                 empty: EmptySpace | None = None) -> tuple[SurfaceHits, np.ndarray]:
+                 chunk: int = 8192, empty: EmptySpace | None = None,
+                 start_m: np.ndarray | None = None) -> tuple[SurfaceHits, np.ndarray]:
     """Sphere-traced hits of pixels uv float [P, 2] of one camera, and their world rays [P, 3].
 
     hits.t is the z-depth in metres of each hit (rays are K^-1 [u, v, 1], so t is z); rays
     that leave the scene box first miss. With `empty`, rays that pass no cell near the
-    surface miss at far without being traced (sky costs table look-ups only).
+    surface miss at far without being traced (sky costs table look-ups only). start_m float
+    [P]: z-depth m where each pixel's march begins (<= near_m: at near_m).
     """
     spec = FieldSpec.from_config(field_cfg)
     d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
@@ -373,9 +378,12 @@ def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: n
     stop = None if empty is None else _sky_free_stop(params, spec, empty, origin, dirs,
                                                      near_m, far, chunk=chunk)
     traced = np.arange(len(uv)) if stop is None else np.flatnonzero(stop > near_m)
+    # from a guided start most rays bracket their surface in one or two steps: short rounds
     sub = trace_rays(params, spec, origins[traced], dirs[traced], near_m, far[traced],
-                     n_steps=n_steps, chunk=chunk, tol=1e-4,  # 1e-4 x scale: < 1 mm indoors
-                     stop=None if stop is None else stop[traced])
+                     n_steps=n_steps, round_steps=12 if start_m is None else 3,
+                     chunk=chunk, tol=1e-4,  # 1e-4 x scale: < 1 mm indoors
+                     stop=None if stop is None else stop[traced],
+                     start=None if start_m is None else np.asarray(start_m)[traced])
     t, hit = far.astype(np.float32), np.zeros(len(uv), bool)
     points = (origins + far[:, None] * dirs).astype(np.float32)
     t[traced], hit[traced], points[traced] = sub.t, sub.hit, sub.points
@@ -400,15 +408,35 @@ def fill_depth_holes(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2
     return out.reshape(depth.shape)
 
 
+@dataclasses.dataclass(frozen=True)
+class TraceGuide:
+    """The field's own mesh (world m), whose raster says where each pixel's march can begin:
+    margin_m in front of the nearest face (export.trace_start_voxels)."""
+
+    vertices: np.ndarray  # float [V, 3] world m
+    faces: np.ndarray  # int [F, 3]
+    margin_m: float
+
+    def start_m(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
+                near_m: float) -> np.ndarray:
+        """float32 [H * W] z-depth m to begin each pixel's march (near_m where no face)."""
+        from panrecon_jax.association.visibility import mesh_depth
+
+        d = mesh_depth(self.vertices, self.faces, K, c2w, (height, width),
+                       near_m=near_m).reshape(-1)
+        return np.where(d > 0, np.maximum(d - self.margin_m, near_m), near_m).astype(np.float32)
+
+
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
                       near_m: float = 0.05, n_steps: int = 96, chunk: int = 8192,
                       instance_class: np.ndarray | None = None,
-                      min_segment_share: float = 0.0):
+                      min_segment_share: float = 0.0, guide: TraceGuide | None = None):
     """render_fn(K, c2w, H, W) for export: sphere-traced surface, heads queried at the hit.
 
     Depth is z-depth in metres (0 where no surface within the scene box); labels need a
     labelled field (stage 2), otherwise only rgb and depth are returned; segments below
-    min_segment_share of the view are unlabelled (drop_small_segments).
+    min_segment_share of the view are unlabelled (drop_small_segments). With a guide, each
+    ray's march begins just in front of the mesh's raster depth instead of at the camera.
     """
     spec = FieldSpec.from_config(field_cfg)
     labels = model.has_labels(params)
@@ -416,8 +444,9 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
     def render(K, c2w, height, width):
         uv = camera.pixel_grid(height, width).reshape(-1, 2)
         n = len(uv)
+        start = None if guide is None else guide.start_m(K, c2w, height, width, near_m)
         hits, d_world = trace_pixels(params, norm, spec, K, c2w, uv, near_m=near_m,
-                                     n_steps=n_steps, chunk=chunk)
+                                     n_steps=n_steps, chunk=chunk, start_m=start)
         t, hit, p = hits.t, hits.hit, hits.points
         world = norm.to_world(p[hit])
         q = query_points(params, world, norm, spec, view_dirs=d_world[hit], labels=labels)
