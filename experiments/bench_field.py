@@ -8,7 +8,8 @@ CPU-seconds of this process, steadier than wall time on a shared machine), compi
 matmul FLOP/s), peak_rss_mib, and the same step figures under "reference": geometry and
 colour grids 16 levels x 2 features, T = 2^19, resolution 16 -> 2048; SDF MLP 1 x 128 with a
 15-d feature output; colour MLP 3 x 64; 4096 rays x 64 samples (24 band, 24 uniform, 16
-importance); depth, colour, SDF and eikonal losses.
+importance); depth, colour, SDF and eikonal losses. "reference_grad_samples" {K: the same}: the
+reference with field.grad_samples = K (an option: the gradient and colour at the K heaviest).
 
 "stage2" holds the default stage-2 step's median seconds with the geometry trained
 (trained_step_s) and fixed (frozen_step_s, train.stage2_frozen), timed in turn.
@@ -55,6 +56,8 @@ REFERENCE = {
     "field.sampling.n_importance": 16,
     "train.batch_rays": 4096, "train.eikonal_samples": 0,
 }
+
+GRAD_SAMPLES_OPTIONS = (8, 16)  # field.grad_samples timed on the reference config besides the default
 
 
 def box_room(n: int = 8, height: int = 240, width: int = 320, half: float = 2.0):
@@ -192,11 +195,15 @@ def run_field_benchmarks(*, steps: int = 5) -> dict:
     out = bench_step(default, data, norm, steps=steps)
     reference = bench_step(load_config(str(CONFIGS / "base.py"), REFERENCE), data, norm,
                            steps=steps)
+    options = {str(k): bench_step(load_config(str(CONFIGS / "base.py"),
+                                             {**REFERENCE, "field.grad_samples": k}),
+                                  data, norm, steps=steps) for k in GRAD_SAMPLES_OPTIONS}
     gflops = matmul_gflops()
     for d in (out, reference):
         d["flops_ratio"] = d["step_gflop"] / d["step_s"] / gflops
     out["matmul_gflops"] = gflops
     out["reference"] = reference
+    out["reference_grad_samples"] = options  # field.grad_samples options (not the default)
     out["stage2"] = bench_stage2(data, norm, steps=steps)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["note"] = ("2 shared CPU cores: other jobs may run at the same time; compare ratios "

@@ -13,7 +13,8 @@ allocator unless --allocator fast (tcmalloc where installed: a user's machine ma
 
 Keys: machine {cpu, cores, python, jax}, allocator, calibration {step_s (the mean of the
 runs), runs [...]}, ratios {reference_step, default_step: calibration step_s / the step's
-step_s; run_in_calibration_steps: the whole run's seconds / calibration step_s}; the field
+step_s; reference_step_grad_samples_K: the same with field.grad_samples = K, an option;
+run_in_calibration_steps: the whole run's seconds / calibration step_s}; the field
 keys (train_samples_per_s, step_s, compile_s, matmul_gflops, flops_ratio, peak_rss_mib,
 reference{...}) and geometry keys (mesh_extract_s_256, ...) top level; "association" (300k
 vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}.
@@ -100,6 +101,8 @@ def ratios(result: dict) -> dict:
         return out
     if "reference" in result:
         out["reference_step"] = cal / result["reference"]["step_s"]
+    for k, r in result.get("reference_grad_samples", {}).items():
+        out[f"reference_step_grad_samples_{k}"] = cal / r["step_s"]
     if "step_s" in result:
         out["default_step"] = cal / result["step_s"]
     if "run" in result:

@@ -16,6 +16,8 @@ def test_ratios_are_the_calibration_step_over_each_measured_time():
               "run": {"total_s": 600.0}}
     assert bench.ratios(result) == {"reference_step": 3.0, "default_step": 4.0,
                                     "run_in_calibration_steps": 100.0}
+    result["reference_grad_samples"] = {"8": {"step_s": 1.5}}
+    assert bench.ratios(result)["reference_step_grad_samples_8"] == 4.0
     assert bench.ratios({"calibration": {"step_s": None}, "step_s": 1.0}) == {
         "reference_step": None, "default_step": None, "run_in_calibration_steps": None}
 
