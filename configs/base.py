@@ -160,7 +160,7 @@ def get_config() -> ml_collections.ConfigDict:
     f.sphere_init_radius = 0.5  # SDF initialised as a sphere (normalised units), ours
     f.sphere_inside_out = True  # init SDF = r - |x|: cameras inside a room start in free space (ours)
     f.label_samples = 8  # label heads at each ray's 8 heaviest samples of 35, not all (ours: labels use detached weights)
-    f.grad_samples = 0  # SDF gradient (normals, eikonal) and colour at each ray's K heaviest samples (0 = all 35)
+    f.grad_samples = 16  # SDF gradient (normals, eikonal) and colour at each ray's 16 heaviest samples of 35 (0 = all; ours: room s0-2 same quality, stage-1 step -26%; 8 costs geometry, docs/method.md)
     f.background = "none"  # none | sky: a learned colour per direction for rays that hit nothing (outdoor) (ours)
     f.sdf_init = "sphere"  # sphere | ground_plane (outdoor: the half-space above the road, data/ground.py) (ours)
     f.ground_plane = ()  # (n_x, n_y, n_z, height_m) world plane for ground_plane; () = estimated from depth

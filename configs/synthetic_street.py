@@ -26,6 +26,9 @@ def outdoor(c) -> None:
     # stage 2 keeps refining the street's geometry (seed 0: Chamfer 46.7 cm after stage 1,
     # 43.9 after stage 2); a frozen stage 2 is not yet measured on the street
     c.train.stage2_frozen = False
+    # the gradient at the 16 heaviest samples is measured on the room only; the street keeps
+    # every sample until it is measured there
+    c.field.grad_samples = 0
 
 
 def get_config():
