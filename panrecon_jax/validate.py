@@ -142,6 +142,13 @@ def config_problems(config) -> list[str]:
     if not 0.0 <= share < 1.0:
         out.append(f"config.export.min_segment_share={share}: expected a share of a view's "
                    "pixels in [0, 1) (0 = keep every segment)")
+    for key in ("field.grad_samples", "field.label_samples"):
+        if int(_value(config, key)) < 0:
+            out.append(f"config.{key}={_value(config, key)!r}: expected a count of samples "
+                       ">= 0 (0 = every sample)")
+    if float(config.export.trace_start_voxels) < 0:
+        out.append(f"config.export.trace_start_voxels={config.export.trace_start_voxels!r}: "
+                   "expected >= 0 mesh voxels (0 = trace from the camera)")
     if int(config.pipeline.profile_steps) < 1:
         out.append(f"config.pipeline.profile_steps must be >= 1 (training steps traced with "
                    f"pipeline.profile_dir), got {config.pipeline.profile_steps}")

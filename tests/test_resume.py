@@ -85,20 +85,28 @@ def _host_config(**extra):
                           "train.ckpt_every_s": 0.0, **HOST, **extra})
 
 
-def test_frames_kept_on_the_host_train_like_frames_on_the_device(config, room, whole, tmp_path):
-    """Host-gathered batches are the rays the in-step sampler draws: same losses, same state."""
+def test_frames_kept_on_the_host_train_like_frames_on_the_device(room, tmp_path):
+    """Host-gathered batches are the rays the in-step sampler draws: same losses, same state.
+
+    Both runs take the gradient at every sample (field.grad_samples = 0): the two programs
+    fuse differently, and a float-order tie in the top-k of the weights would pick another
+    sample for a few rays, which is not what this compares."""
+    every = {"field.grad_samples": 0}
+    config = make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
+                            "train.ckpt_every_s": 0.0, **every})
+    loop.train(config, 1, *room, tmp_path / "device", progress=False)
     lines = []
-    loop.train(_host_config(), 1, *room, tmp_path, progress=False, log=lines.append)
+    loop.train(_host_config(**every), 1, *room, tmp_path / "host", progress=False,
+               log=lines.append)
     assert any("stay on the host" in line for line in lines)
-    host = workdir.read_jsonl(tmp_path / "metrics.jsonl")
-    dev = workdir.read_jsonl(whole[0] / "metrics.jsonl")
+    host = workdir.read_jsonl(tmp_path / "host" / "metrics.jsonl")
+    dev = workdir.read_jsonl(tmp_path / "device" / "metrics.jsonl")
     assert [r["step"] for r in host] == [r["step"] for r in dev]
     for a, b in zip(host, dev):
         for k in ("loss", "depth", "color", "sdf_near", "eikonal"):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=f"step {a['step']} {k}")
-    template = fresh_state(config)
-    a = loop.load_checkpoint(tmp_path, template)
-    b = loop.load_checkpoint(whole[0], fresh_state(config))
+    a = loop.load_checkpoint(tmp_path / "host", fresh_state(config))
+    b = loop.load_checkpoint(tmp_path / "device", fresh_state(config))
     # the two programs fuse differently (float order); other rays would move Adam's
     # normalised steps by ~lr = 1e-2, a thousand times this tolerance
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
