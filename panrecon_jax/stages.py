@@ -424,10 +424,9 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
     for i, name in enumerate(tqdm(test.names, desc="eval views", leave=False)):
         pred = _read_test_render(r.path("export", "renders"), name, test.height, test.width)
         if pred is None:  # export skipped, scaled, or files removed: trace the view here
-            guide = None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces)
-            render_fn = render_fn or surface_render_fn(params, r.norm, r.config.field, thing,
-                                                       instance_class=_instance_class(r),
-                                                       guide=guide)
+            render_fn = render_fn or surface_render_fn(
+                params, r.norm, r.config.field, thing, instance_class=_instance_class(r),
+                guide=None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces))
             pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
         if "semantic" in pred:
             pred["semantic"], pred["instance"] = drop_small_segments(

@@ -25,10 +25,15 @@ def room():
     return box_room()
 
 
+def _run_config(**extra):
+    """The module's run: STEPS steps, logs every 2, checkpoints every 3 (and not by time)."""
+    return make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
+                          "train.ckpt_every_s": 0.0, **extra})
+
+
 @pytest.fixture(scope="module")
 def config():
-    return make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
-                          "train.ckpt_every_s": 0.0})
+    return _run_config()
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +53,7 @@ def _final_bytes(stage_dir):
 def test_a_killed_run_resumes_to_the_same_bytes(config, room, whole, tmp_path):
     """Killed after step 5 (last checkpoint at step 3): steps 4-5 are redone, bit for bit,
     so params, Adam state, step and key of the final checkpoint equal an unbroken run's."""
-    killed = make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
-                            "train.ckpt_every_s": 0.0, "train.debug_nan_at_step": 6})
+    killed = _run_config(**{"train.debug_nan_at_step": 6})
     with pytest.raises(loop.NonFiniteLoss):  # the NaN hook as a kill in step 6
         loop.train(killed, 1, *room, tmp_path, progress=False)
     assert json.loads((tmp_path / loop.META).read_text())["step"] == 3
@@ -81,8 +85,7 @@ HOST = {"train.device_frames_gib": 0.0}  # the frames stay on the host: batches 
 
 
 def _host_config(**extra):
-    return make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
-                          "train.ckpt_every_s": 0.0, **HOST, **extra})
+    return _run_config(**HOST, **extra)
 
 
 def test_frames_kept_on_the_host_train_like_frames_on_the_device(room, tmp_path):
@@ -92,8 +95,7 @@ def test_frames_kept_on_the_host_train_like_frames_on_the_device(room, tmp_path)
     fuse differently, and a float-order tie in the top-k of the weights would pick another
     sample for a few rays, which is not what this compares."""
     every = {"field.grad_samples": 0}
-    config = make_config(**{"train.steps": STEPS, "train.log_every": 2, "train.ckpt_every": 3,
-                            "train.ckpt_every_s": 0.0, **every})
+    config = _run_config(**every)
     loop.train(config, 1, *room, tmp_path / "device", progress=False)
     lines = []
     loop.train(_host_config(**every), 1, *room, tmp_path / "host", progress=False,

@@ -148,18 +148,19 @@ def test_depth_holes_are_traced_on_the_field_and_only_the_holes():
     assert np.all(filled[~kept & (dirs[..., 2] > 0)] == 0)  # the sky stays a hole
 
 
-def test_surface_renders_paint_the_sky_where_rays_miss():
+def _ground_plane_view(background: str):
+    """(spec, norm, params, K, c2w, h, w): a field initialised as the ground z = 0 m and a
+    12 x 16 camera 1.5 m above it, level, looking along +x."""
     import dataclasses
 
     from panrecon_jax.config import load_config
     from panrecon_jax.data.scene import SceneNorm
     from panrecon_jax.field import model
-    from panrecon_jax.geometry.views import surface_render_fn
     from tests.conftest import REPO
 
     cfg = load_config(str(REPO / "configs" / "smoke.py"))
     spec = dataclasses.replace(model.FieldSpec.from_config(cfg.field), sdf_hidden=128,
-                               background="sky")
+                               background=background)
     norm = SceneNorm(np.zeros(3), 10.0, -np.full(3, 10.0), np.full(3, 10.0))
     params = model.init_field(jax.random.PRNGKey(1), spec, ground_plane=(0.0, 0.0, 1.0, 0.0))
     h, w, f = 12, 16, 15.0
@@ -167,6 +168,15 @@ def test_surface_renders_paint_the_sky_where_rays_miss():
     c2w = np.eye(4)
     c2w[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # level, along +x
     c2w[2, 3] = 1.5
+    return spec, norm, params, K, c2w, h, w
+
+
+def test_surface_renders_paint_the_sky_where_rays_miss():
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import surface_render_fn
+
+    spec, norm, params, K, c2w, h, w = _ground_plane_view("sky")
+    f = K[0, 0]
     out = surface_render_fn(params, norm, spec, np.zeros(1, bool), chunk=64)(K, c2w, h, w)
     miss = out["depth"] == 0
     assert miss[: h // 2].all() and (~miss[-2:]).all()  # sky above the horizon, floor below
@@ -180,23 +190,9 @@ def test_a_mesh_guided_trace_finds_the_same_surface_from_just_in_front_of_it():
     """TraceGuide starts each ray margin_m before the mesh's raster depth: with the field's
     own surface as the mesh the hits and depths are the unguided ones; a mesh behind that
     surface would start the march past it (so the start is really used)."""
-    import dataclasses
-
-    from panrecon_jax.config import load_config
-    from panrecon_jax.data.scene import SceneNorm
-    from panrecon_jax.field import model
     from panrecon_jax.geometry.views import TraceGuide, surface_render_fn
-    from tests.conftest import REPO
 
-    cfg = load_config(str(REPO / "configs" / "smoke.py"))
-    spec = dataclasses.replace(model.FieldSpec.from_config(cfg.field), sdf_hidden=128)
-    norm = SceneNorm(np.zeros(3), 10.0, -np.full(3, 10.0), np.full(3, 10.0))
-    params = model.init_field(jax.random.PRNGKey(1), spec, ground_plane=(0.0, 0.0, 1.0, 0.0))
-    h, w, f = 12, 16, 15.0
-    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
-    c2w = np.eye(4)
-    c2w[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # level, along +x
-    c2w[2, 3] = 1.5
+    spec, norm, params, K, c2w, h, w = _ground_plane_view("none")
 
     def quad(z):  # a 40 x 80 m rectangle ahead of the camera at height z m, two triangles
         v = np.array([[1, -40, z], [41, -40, z], [41, 40, z], [1, 40, z]], float)

@@ -246,7 +246,7 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
         return jnp.sum(s), (s, g, p)
 
     grad, (s, _, psi_g) = jax.grad(geo, has_aux=True)(x_n)
-    normal = grad / jnp.maximum(jnp.linalg.norm(grad, axis=-1, keepdims=True), 1e-6)
+    normal = _unit_normal(grad)
     view = _unit(dirs_n)
     psi_c = encode_t(params["grid"]["color"], _to01(x_n), spec.color)
     rgb = jax.nn.sigmoid(heads.mlp_apply_parts(
@@ -362,9 +362,8 @@ def _shade_top(params: dict, rays: Rays, t: jax.Array, w: jax.Array, acc: jax.Ar
     q = _at_samples(lambda x, d: query(params, x, d, spec), rays,
                     jnp.take_along_axis(t, top, axis=-1))
     kept = jax.lax.stop_gradient(acc / jnp.maximum(jnp.sum(w_top, axis=-1), 1e-6))
-    normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True), 1e-6)
     return {"rgb": render.composite(w_top, q["rgb"]) * kept[:, None],
-            "normal": render.composite(w_top, normal), "grad": q["grad"]}
+            "normal": render.composite(w_top, _unit_normal(q["grad"])), "grad": q["grad"]}
 
 
 def _composite_labels(params: dict, rays: Rays, t: jax.Array, w: jax.Array, q: dict,
@@ -408,10 +407,8 @@ def render_rays(params: dict, rays: Rays, key: jax.Array | None, field_cfg, *,
     if _grad_top(spec):
         shaded = _shade_top(params, rays, t, w, acc, spec)
     else:
-        normal = q["grad"] / jnp.maximum(jnp.linalg.norm(q["grad"], axis=-1, keepdims=True),
-                                         1e-6)
-        shaded = {"rgb": render.composite(w, q["rgb"]), "normal": render.composite(w, normal),
-                  "grad": q["grad"]}
+        shaded = {"rgb": render.composite(w, q["rgb"]),
+                  "normal": render.composite(w, _unit_normal(q["grad"])), "grad": q["grad"]}
     rgb = shaded["rgb"]
     if "sky" in params:
         rgb = rgb + (1.0 - acc)[:, None] * sky_color(params, rays.direction, spec)
@@ -454,6 +451,11 @@ def sky_color(params: dict, dirs: jax.Array, field_cfg) -> jax.Array:
     return jax.nn.sigmoid(heads.mlp_apply(params["sky"],
                                           heads.sh_encoding(_unit(dirs), spec.dir_degree),
                                           jax.nn.relu))
+
+
+def _unit_normal(grad: jax.Array) -> jax.Array:
+    """grad [..., 3] of the SDF as a unit normal (a zero gradient stays near zero)."""
+    return grad / jnp.maximum(jnp.linalg.norm(grad, axis=-1, keepdims=True), 1e-6)
 
 
 def _unit(dirs: jax.Array) -> jax.Array:
