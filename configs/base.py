@@ -200,6 +200,9 @@ def get_config() -> ml_collections.ConfigDict:
     t.ckpt_every = 500
     t.ckpt_every_s = 120.0  # also checkpoint after this many seconds (a kill loses at most this; 0 = steps only)
     t.debug_nan_at_step = -1  # testing hook: the loss of this step is NaN (-1 = off)
+    # share of each batch drawn from the pixels with depth; the rest uniform over all pixels
+    # (0 = uniform, the paper; ours: sparse LiDAR gives few percent of rays a depth target)
+    t.depth_ray_share = 0.0
     t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)
     t.device_frames_gib = 2.0  # training frames above this stay on the host (memory-mapped), each step's rays gathered there (train/batcher.py)
     t.devices = 1  # data-parallel devices: 1 = one, 0 = all local, n = the first n (rays sharded; train/parallel.py)

@@ -169,6 +169,10 @@ def config_problems(config) -> list[str]:
         out.append(f"config.train.stage2_frozen=True keeps stage 1's geometry fixed, but "
                    f"config.train.stage2_init={config.train.stage2_init!r} starts stage 2 from "
                    "scratch: set stage2_init='stage1' or stage2_frozen=False")
+    share = config.train.depth_ray_share
+    if not 0.0 <= share < 1.0:
+        out.append(f"config.train.depth_ray_share={share!r}: expected a share of each batch in "
+                   "[0, 1) drawn from the pixels with depth (0 = a uniform draw)")
     if not config.train.device_frames_gib >= 0:
         out.append(f"config.train.device_frames_gib={config.train.device_frames_gib!r}: expected "
                    ">= 0 GiB (0 = training frames always on the host)")

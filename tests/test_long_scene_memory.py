@@ -108,6 +108,17 @@ def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
             np.testing.assert_array_equal(np.asarray(host_tgt[k]), np.asarray(tgt[k]), k)
         for a, b in zip(host_rays, rays):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # with a share of the rays drawn from the pixels with depth: the same batch again
+    device = in_memory.to_device(norm, thing_mask=thing, depth_pixels=True)
+    for step in range(2):
+        key = jax.random.fold_in(jax.random.PRNGKey(1), step)
+        rays, tgt = jax.jit(sample_batch, static_argnums=(2, 3))(device, key, 512, 128)
+        host_rays, host_tgt = sample_batch_host(mapped, norm, key, 512, 128)
+        assert (np.asarray(tgt["depth"])[-128:] > 0).all()
+        for k in tgt:
+            np.testing.assert_array_equal(np.asarray(host_tgt[k]), np.asarray(tgt[k]), k)
+        for a, b in zip(host_rays, rays):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_frames_max_of_a_memory_mapped_stack_reads_it_in_blocks(tmp_path):

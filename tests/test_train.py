@@ -224,15 +224,9 @@ def test_instance_targets_follow_the_label_rules():
 
 def test_batcher_draws_real_pixels_of_every_frame(room):
     data, norm = room
-    code = np.zeros_like(data.rgb)
-    code[..., 0] = np.arange(N)[:, None, None] * 60
-    code[..., 1] = np.arange(H)[None, :, None] * 10
-    code[..., 2] = np.arange(W)[None, None, :] * 7
-    coded = TrainData(rgb=code, depth=data.depth, K=data.K, c2w=data.c2w)
-    rays, tgt = jax.jit(sample_batch, static_argnums=2)(coded.to_device(norm),
+    rays, tgt = jax.jit(sample_batch, static_argnums=2)(pixel_coded(data).to_device(norm),
                                                        jax.random.PRNGKey(0), 512)
-    rgb = np.rint(np.asarray(tgt["rgb"]) * 255).astype(int)
-    f, v, u = rgb[:, 0] // 60, rgb[:, 1] // 10, rgb[:, 2] // 7
+    f, v, u = drawn_pixels(tgt)
     assert np.bincount(f, minlength=N).min() > 512 / N * 0.6
     np.testing.assert_allclose(rays.origin, (data.c2w[f, :3, 3] - norm.center) / norm.scale,
                                atol=1e-6)
@@ -240,6 +234,45 @@ def test_batcher_draws_real_pixels_of_every_frame(room):
     d = np.einsum("rij,rj->ri", data.c2w[f, :3, :3],
                   camera.camera_dirs(K, np.stack([u, v], -1).astype(float))) / norm.scale
     np.testing.assert_allclose(rays.direction, d, atol=1e-5)
+
+
+def pixel_coded(data: TrainData) -> TrainData:
+    """data with rgb = (60 frame, 10 v, 7 u): each drawn ray says which pixel it is."""
+    code = np.zeros_like(data.rgb)
+    code[..., 0] = np.arange(N)[:, None, None] * 60
+    code[..., 1] = np.arange(H)[None, :, None] * 10
+    code[..., 2] = np.arange(W)[None, None, :] * 7
+    return TrainData(rgb=code, depth=data.depth, K=data.K, c2w=data.c2w)
+
+
+def drawn_pixels(tgt: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame, v, u) int [R] of pixel_coded rays."""
+    rgb = np.rint(np.asarray(tgt["rgb"]) * 255).astype(int)
+    return rgb[:, 0] // 60, rgb[:, 1] // 10, rgb[:, 2] // 7
+
+
+def test_a_depth_share_draws_its_rays_from_the_pixels_with_depth_and_only_those(room):
+    data, norm = room
+    coded = pixel_coded(data)
+    has_depth = np.random.default_rng(3).random(data.depth.shape) < 0.3  # LiDAR-like
+    sparse = TrainData(rgb=coded.rgb, depth=np.where(has_depth, data.depth, 0.0), K=data.K,
+                       c2w=data.c2w)
+    draw = jax.jit(sample_batch, static_argnums=(2, 3))
+    key = jax.random.PRNGKey(4)
+    _, mixed = draw(sparse.to_device(norm, depth_pixels=True), key, 512, 200)
+    f, v, u = drawn_pixels(mixed)
+    assert has_depth[f[-200:], v[-200:], u[-200:]].all()  # the last 200: pixels with depth
+    assert 0.2 < has_depth[f[:-200], v[:-200], u[:-200]].mean() < 0.4  # the rest: uniform
+    flat = (f[-200:] * H + v[-200:]) * W + u[-200:]
+    assert len(np.unique(flat)) > 150  # many different depth pixels, not a few repeated
+    np.testing.assert_array_equal(np.asarray(mixed["depth"]), sparse.depth[f, v, u])
+    # share 0 draws exactly what the uniform batcher draws, key for key
+    _, uniform = draw(sparse.to_device(norm), key, 512, 0)
+    _, plain = jax.jit(sample_batch, static_argnums=2)(coded.to_device(norm), key, 512)
+    np.testing.assert_array_equal(drawn_pixels(uniform), drawn_pixels(plain))
+    with pytest.raises(ValueError, match="needs pixels with depth"):
+        empty = TrainData(rgb=data.rgb, depth=np.zeros_like(data.depth), K=data.K, c2w=data.c2w)
+        draw(empty.to_device(norm, depth_pixels=True), key, 512, 200)
 
 
 def test_bilinear_features_align_pixel_centres():
@@ -383,11 +416,13 @@ def test_stage2_frozen_trains_only_the_labels_with_the_full_steps_label_losses(r
 @pytest.mark.parametrize("key, value, expect", [
     ("train.stage2_init", "scratch", "stage2_frozen=True keeps stage 1's geometry"),
     ("train.device_frames_gib", -1.0, "device_frames_gib=-1.0: expected >= 0 GiB"),
+    ("train.depth_ray_share", 1.0, "depth_ray_share=1.0: expected a share of each batch"),
 ])
 def test_train_keys_that_cannot_work_are_reported_before_any_stage(key, value, expect):
     from panrecon_jax.validate import config_problems
 
     config = make_config(**{"train.stage2_frozen": True})
-    assert not [p for p in config_problems(config) if "stage2_frozen" in p or "frames_gib" in p]
+    assert not [p for p in config_problems(config)
+                if "stage2_frozen" in p or "frames_gib" in p or "depth_ray_share" in p]
     problems = config_problems(make_config(**{"train.stage2_frozen": True, key: value}))
     assert any(expect in p for p in problems), problems

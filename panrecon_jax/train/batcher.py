@@ -4,7 +4,10 @@
 labels and features); `to_device` turns it into `DeviceData`, a pytree of compact device
 arrays (uint8 rgb, float32 depth, uint16 labels, float16 features). `sample_batch` draws the
 configured number of rays uniformly over all pixels of all frames with a jax key, so no
-host transfer happens per step and every batch has the same shape. Frames larger than
+host transfer happens per step and every batch has the same shape. With sparse depth
+(LiDAR) a fixed number of them (config.train.depth_ray_share) is drawn from the pixels
+that have depth instead, so the geometry losses see more than the few percent of rays that
+a uniform draw gives them. Frames larger than
 config.train.device_frames_gib stay on the host instead (memory-mapped for long scenes) and
 `sample_batch_host` gathers the same batch for the same key there (frames_on_host).
 """
@@ -60,6 +63,8 @@ class TrainData:
     semantic: np.ndarray | None = None  # uint16 [N, H, W], 0 = unknown, 1..C
     instance: np.ndarray | None = None  # uint16 [N, H, W], 0 = none, global ids 1..N
     features: np.ndarray | None = None  # float16 [N, h, w, D] low-resolution feature maps
+    _depth_pixels: np.ndarray | None = dataclasses.field(default=None, init=False, repr=False,
+                                                         compare=False)  # depth_pixels' cache
 
     def __post_init__(self):
         self.rgb = np.asanyarray(self.rgb)  # asany: a memmap stays one (no copy)
@@ -121,6 +126,19 @@ class TrainData:
     def num_frames(self) -> int:
         return int(self.rgb.shape[0])
 
+    def depth_pixels(self) -> np.ndarray:
+        """int32 [M] flat indices into [N, H, W] of the pixels with depth, read a frame at a
+        time (memory-mapped depth stays on disk); cached."""
+        if self._depth_pixels is None:
+            n, h, w = self.depth.shape
+            if n * h * w >= 2**31:
+                raise ValueError(f"TrainData: {n} frames of {h}x{w} exceed int32 pixel indices")
+            parts = [np.flatnonzero(np.asarray(self.depth[k]) > 0).astype(np.int32) + k * h * w
+                     for k in range(n)]
+            release_pages(self.depth)
+            self._depth_pixels = np.concatenate(parts) if parts else np.zeros(0, np.int32)
+        return self._depth_pixels
+
     @property
     def has_labels(self) -> bool:
         return self.semantic is not None and self.instance is not None
@@ -132,19 +150,22 @@ class TrainData:
         return sum(a.nbytes for a in arrays if a is not None) / 2**30
 
     def to_device(self, norm, *, thing_mask: np.ndarray | None = None,
-                  num_instances: int | None = None) -> "DeviceData":
+                  num_instances: int | None = None, depth_pixels: bool = False) -> "DeviceData":
         """Device arrays for the step; thing_mask bool [C + 1] (ClassRegistry.thing_mask()).
 
         num_instances: instance slots incl. 0; ids at or above it are an error here rather
-        than a silent wrong target later.
+        than a silent wrong target later. depth_pixels: see host_arrays.
         """
         return jax.tree.map(jnp.asarray, self.host_arrays(norm, thing_mask=thing_mask,
-                                                          num_instances=num_instances))
+                                                          num_instances=num_instances,
+                                                          depth_pixels=depth_pixels))
 
     def host_arrays(self, norm, *, thing_mask: np.ndarray | None = None,
-                    num_instances: int | None = None) -> "DeviceData":
+                    num_instances: int | None = None,
+                    depth_pixels: bool = False) -> "DeviceData":
         """The checked DeviceData as host numpy arrays (to_device's arguments), so a multi-host
-        run can place each process's share of the frames itself (train/distributed.py)."""
+        run can place each process's share of the frames itself (train/distributed.py).
+        depth_pixels: also the flat indices of the pixels with depth (depth_ray_share > 0)."""
         if self.has_labels:
             if thing_mask is None:
                 raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
@@ -164,7 +185,15 @@ class TrainData:
             center=np.asarray(norm.center, np.float32),
             scale=np.asarray(norm.scale, np.float32),
             semantic=self.semantic, instance=self.instance, features=self.features,
-            is_thing=None if thing_mask is None else np.asarray(thing_mask))
+            is_thing=None if thing_mask is None else np.asarray(thing_mask),
+            depth_pixels=self.depth_pixels() if depth_pixels else None)
+
+
+def depth_rays(config) -> int:
+    """Rays of each batch drawn from the pixels with depth: config.train.batch_rays x
+    depth_ray_share, rounded (0 = a uniform draw over all pixels)."""
+    t = config.train
+    return int(round(int(t.batch_rays) * float(t.depth_ray_share)))
 
 
 def frames_gib(n: int, height: int, width: int, *, labels: bool = False,
@@ -200,11 +229,12 @@ class DeviceData(NamedTuple):
     instance: jax.Array | None = None  # uint16 [N, H, W]
     features: jax.Array | None = None  # float16 [N, h, w, D]
     is_thing: jax.Array | None = None  # bool [C + 1]
+    depth_pixels: jax.Array | None = None  # int32 [M] flat [N, H, W] indices with depth > 0
 
     def without_frames(self) -> "DeviceData":
         """Only what a step given a host-gathered batch reads (center, scale, is_thing)."""
         return self._replace(rgb=None, depth=None, K=None, c2w=None, semantic=None,
-                             instance=None, features=None)
+                             instance=None, features=None, depth_pixels=None)
 
 
 def _feature_corners(u: jax.Array, v: jax.Array, h: int, w: int, height: int, width: int):
@@ -239,12 +269,38 @@ def bilinear_features(features: jax.Array, frame: jax.Array, u: jax.Array, v: ja
                   features[frame, y1i, x0i], features[frame, y1i, x1i], ax, ay)
 
 
-def draw_pixels(key: jax.Array, batch: int, n: int, height: int, width: int):
-    """(frame, v, u) int32 [batch]: pixels drawn uniformly (with replacement) over n frames."""
-    flat = jax.random.randint(key, (batch,), 0, n * height * width, dtype=jnp.int32)
-    frame = flat // (height * width)
+def draw_flat(key: jax.Array, batch: int, n: int, height: int, width: int,
+              num_depth_pixels: int = 0, depth_rays: int = 0) -> tuple[jax.Array, jax.Array]:
+    """(flat int32 [batch - depth_rays] uniform over all n x height x width pixels, pick int32
+    [depth_rays] uniform over num_depth_pixels): a batch's draw, for the device (draw_pixels)
+    and the host (sample_batch_host) alike. depth_rays 0 draws as before, key for key."""
+    if depth_rays <= 0:
+        return (jax.random.randint(key, (batch,), 0, n * height * width, dtype=jnp.int32),
+                jnp.zeros(0, jnp.int32))
+    if num_depth_pixels <= 0:
+        raise ValueError("depth_rays > 0 needs pixels with depth (TrainData.depth_pixels)")
+    k_all, k_depth = jax.random.split(key)
+    return (jax.random.randint(k_all, (batch - depth_rays,), 0, n * height * width,
+                               dtype=jnp.int32),
+            jax.random.randint(k_depth, (depth_rays,), 0, num_depth_pixels, dtype=jnp.int32))
+
+
+def _unflatten(flat, height: int, width: int):
+    """(frame, v, u) of flat [N, H, W] pixel indices."""
     pix = flat % (height * width)
-    return frame, pix // width, pix % width
+    return flat // (height * width), pix // width, pix % width
+
+
+def draw_pixels(key: jax.Array, batch: int, n: int, height: int, width: int,
+                depth_pixels: jax.Array | None = None, depth_rays: int = 0):
+    """(frame, v, u) int32 [batch]: pixels drawn uniformly (with replacement) over n frames,
+    the last depth_rays of them uniformly over depth_pixels (int32 [M] flat indices,
+    TrainData.depth_pixels) instead (draw_flat)."""
+    m = 0 if depth_pixels is None else int(depth_pixels.shape[0])
+    flat, pick = draw_flat(key, batch, n, height, width, m, depth_rays)
+    if depth_rays > 0:
+        flat = jnp.concatenate([flat, depth_pixels[pick]])
+    return _unflatten(flat, height, width)
 
 
 def _rays_and_targets(K, c2w, center, scale, frame, u, v, rgb, depth, semantic=None,
@@ -262,15 +318,17 @@ def _rays_and_targets(K, c2w, center, scale, frame, u, v, rgb, depth, semantic=N
     return Rays(origin, direction, depth, scale), targets
 
 
-def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, dict]:
-    """`batch` rays drawn uniformly (with replacement) over all pixels of all frames.
+def sample_batch(data: DeviceData, key: jax.Array, batch: int,
+                 depth_rays: int = 0) -> tuple[Rays, dict]:
+    """`batch` rays drawn uniformly (with replacement) over all pixels of all frames, the
+    last depth_rays of them over the pixels with depth (data.depth_pixels; draw_pixels).
 
     Returns (rays, targets): targets rgb [R, 3] in [0, 1], depth [R] metres (0 = none),
     frame int32 [R] (the ray's frame: per-frame instance ids need it), and
     when the data has them semantic / instance int32 [R] and feature [R, D].
     """
     n, (height, width) = data.K.shape[0], data.depth.shape[1:]  # depth may be padded
-    frame, v, u = draw_pixels(key, batch, n, height, width)
+    frame, v, u = draw_pixels(key, batch, n, height, width, data.depth_pixels, depth_rays)
     feature = None if data.features is None else bilinear_features(
         data.features, frame, u.astype(jnp.float32), v.astype(jnp.float32), height, width)
     labelled = data.semantic is not None
@@ -281,9 +339,7 @@ def sample_batch(data: DeviceData, key: jax.Array, batch: int) -> tuple[Rays, di
         data.instance[frame, v, u] if labelled else None, feature)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def _draw_pixels_jit(key, batch, n, height, width):
-    return draw_pixels(key, batch, n, height, width)
+_draw_flat_jit = jax.jit(draw_flat, static_argnums=(1, 2, 3, 4, 5, 6))
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
@@ -299,14 +355,17 @@ def _gather(array: np.ndarray, *corners) -> list[jax.Array]:
     return out
 
 
-def sample_batch_host(data: "TrainData", norm, key: jax.Array, batch: int
-                      ) -> tuple[Rays, dict]:
+def sample_batch_host(data: "TrainData", norm, key: jax.Array, batch: int,
+                      depth_rays: int = 0) -> tuple[Rays, dict]:
     """`sample_batch`'s batch for the same key, read from host arrays (memory-mapped ones
     stay on disk: only the drawn pixels and feature cells are read, and their pages dropped
     after each gather), for frames too many to hold on the device. norm: SceneNorm. Same
     rays and targets as sample_batch."""
     n, height, width = data.depth.shape
-    frame, v, u = (np.asarray(a) for a in _draw_pixels_jit(key, batch, n, height, width))
+    depth_pixels = data.depth_pixels() if depth_rays > 0 else np.zeros(0, np.int32)
+    flat, pick = (np.asarray(a) for a in _draw_flat_jit(key, batch, n, height, width,
+                                                       len(depth_pixels), depth_rays))
+    frame, v, u = _unflatten(np.concatenate([flat, depth_pixels[pick]]), height, width)
     pixel = (frame, v, u)
     feature = None
     if data.features is not None:

@@ -35,7 +35,8 @@ from panrecon_jax import profiling, workdir as wd
 from panrecon_jax.config import class_registry
 from panrecon_jax.field.model import add_label_branches, has_labels, init_field
 from panrecon_jax.train import distributed, parallel
-from panrecon_jax.train.batcher import TrainData, frames_on_host, sample_batch_host
+from panrecon_jax.train.batcher import (TrainData, depth_rays, frames_on_host,
+                                        sample_batch_host)
 from panrecon_jax.train.state import TrainState, init_state
 from panrecon_jax.train.step import host_batch_key, make_train_step, optimizer_for, total_steps
 
@@ -277,8 +278,13 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                          "needs stage 1's params (init_params), or set stage2_frozen=False")
     if stage == 1:  # stage 1 never sees labels, whatever data carries
         data = dataclasses.replace(data, semantic=None, instance=None, features=None)
+    n_depth = depth_rays(config)
+    if n_depth > 0 and not len(data.depth_pixels()):
+        raise ValueError(f"config.train.depth_ray_share={config.train.depth_ray_share} draws "
+                         "rays from the pixels with depth, but no training frame has depth")
     host_data = data.host_arrays(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
-                                 num_instances=int(config.field.max_instances))
+                                 num_instances=int(config.field.max_instances),
+                                 depth_pixels=n_depth > 0)
     optimizer = optimizer_for(config, stage=stage)
     state = init_state(initial_params(config, stage, init_params=init_params), optimizer,
                        int(config.seed))
@@ -329,8 +335,9 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
         for step in range(start + 1, end + 1):
             if step == nan_at:  # testing hook: the loss of this step is NaN
                 state = state._replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
-            rays = (sample_batch_host(data, norm, host_batch_key(base_key, step - 1), batch)
-                    if on_host else None)  # the rays the step would draw at state.step
+            # the rays the step would draw at state.step
+            rays = (sample_batch_host(data, norm, host_batch_key(base_key, step - 1), batch,
+                                      n_depth) if on_host else None)
             with trace.step(step):
                 state, metrics = step_fn(state, device_data, rays)
             trace.done(step, metrics)

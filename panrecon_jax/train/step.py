@@ -39,7 +39,7 @@ from panrecon_jax.field.model import (FieldSpec, render_label_rays, render_rays,
 from panrecon_jax.field.rays import metres_per_t
 from panrecon_jax.field.render import inv_s
 from panrecon_jax.train import parallel
-from panrecon_jax.train.batcher import DeviceData, sample_batch
+from panrecon_jax.train.batcher import DeviceData, depth_rays, sample_batch
 from panrecon_jax.train.state import TrainState, make_optimizer
 
 TRACES: collections.Counter = collections.Counter()  # traces of the step body, per stage
@@ -75,6 +75,7 @@ class StepSpec:
     instance_loss: str = "global"  # global | linear_assignment | contrastive (module docstring)
     contrastive_temperature: float = 0.1
     frozen: bool = False  # stage 2 trains the label branches only (train.stage2_frozen)
+    depth_rays: int = 0  # rays per batch drawn from the pixels with depth (batcher.depth_rays)
 
     @classmethod
     def from_config(cls, config, stage: int) -> "StepSpec":
@@ -98,7 +99,8 @@ class StepSpec:
                    devices=parallel.num_devices(config),
                    instance_loss=method if method in PER_FRAME_METHODS else "global",
                    contrastive_temperature=float(config.association.contrastive_temperature),
-                   frozen=stage == 2 and bool(t.stage2_frozen))
+                   frozen=stage == 2 and bool(t.stage2_frozen),
+                   depth_rays=depth_rays(config))
 
 
 def instance_targets(semantic: jax.Array, instance: jax.Array,
@@ -189,7 +191,8 @@ def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
                 batch: tuple | None = None) -> dict:
     k_batch, k_render, k_eik = keys  # step_keys
     # batch: (rays, targets) gathered on the host for k_batch, or drawn here from data's frames
-    rays, tgt = sample_batch(data, k_batch, spec.batch_rays) if batch is None else batch
+    rays, tgt = (sample_batch(data, k_batch, spec.batch_rays, spec.depth_rays)
+                 if batch is None else batch)
     rays, tgt = parallel.shard_rays((rays, tgt), parallel.ray_mesh(spec.devices))
     if spec.frozen:  # stage 1's geometry and colour fixed: their losses are constants
         out = render_label_rays(params, rays, k_render, spec.field, train=True)
