@@ -29,6 +29,10 @@ def outdoor(c) -> None:
     # the gradient at the 16 heaviest samples is measured on the room only; the street keeps
     # every sample until it is measured there
     c.field.grad_samples = 0
+    # LiDAR depth covers ~8 % of the pixels, so a uniform batch gave the depth and SDF losses
+    # ~160 of its 2048 rays: half of each batch comes from the pixels with depth (street seed
+    # 0, stage 1: Chamfer-L1 30.2 -> 16.6 cm, F@5cm 0.42 -> 0.55; 0.75: 15.6 cm, 0.54)
+    c.train.depth_ray_share = 0.5
 
 
 def get_config():

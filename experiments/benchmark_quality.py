@@ -31,6 +31,8 @@ import numpy as np  # noqa: E402
 
 from machine_info import machine  # noqa: E402
 
+from panrecon_jax.stages import CLASS_MCOV  # noqa: E402
+
 SCENES = {"room": "configs/synthetic_room.py", "street": "configs/synthetic_street.py"}
 WORLDS = {
     "honest": {},
@@ -130,7 +132,9 @@ def markdown(table: dict, world: str, seeds: list[int]) -> str:
     lines = [f"World `{world}`, seeds {', '.join(map(str, done)) or 'none'}: mean ± std (per "
              "seed)." + (f" Seeds {missing} have no finished run." if missing else ""), "",
              "| metric | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
-    for key, label, unit in ROWS:
+    per_class = sorted({k for s in scenes for k in table[s] if k.startswith(CLASS_MCOV)})
+    rows = (*ROWS, *((k, f"mCov of {k[len(CLASS_MCOV):]} (path views)", "%") for k in per_class))
+    for key, label, unit in rows:
         if not any(key in table[s] for s in scenes):
             continue
         cells = []

@@ -449,6 +449,12 @@ def _read_test_render(folder, name: str, height: int, width: int) -> dict | None
 
 
 VIEW_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov")  # 2D scores of a view set
+CLASS_MCOV = "mcov_class_"  # + class name: the path views' mCov over that class's instances
+
+
+def class_key(classes, class_id: int) -> str:
+    """metrics.json key of a class's mCov (spaces in the name become underscores)."""
+    return CLASS_MCOV + str(classes.names[class_id - 1]).replace(" ", "_")
 PERCENT_KEYS = (*VIEW_KEYS, *(f"offpath_{k}" for k in VIEW_KEYS), "mesh_miou", "mesh_mcov")
 
 
@@ -458,7 +464,7 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
     mCov is the standard one: IoU over all pixels of the predicted instance, so a
     prediction that spills onto stuff or void pays for it (docs/metrics.md).
     """
-    from panrecon_jax.evaluation.instance import coverage
+    from panrecon_jax.evaluation.instance import coverage, coverage_by_class
     from panrecon_jax.evaluation.panoptic import panoptic_quality
     from panrecon_jax.evaluation.semantic import semantic_metrics
 
@@ -473,7 +479,9 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
     cov = coverage(pred_ins, gt_ins)
     scores = dict(pq_s=pq["pq"], sq=pq["sq"], rq=pq["rq"], miou=sem["miou"], macc=sem["macc"],
                   mcov=cov["mcov"], mwcov=cov["mwcov"], pq_th=pq["pq_th"], pq_st=pq["pq_st"],
-                  per_class=pq["per_class"])
+                  per_class=pq["per_class"],
+                  mcov_by_class={class_key(r.classes, c): v for c, v in
+                                 coverage_by_class(pred_ins, gt_ins, gt_sem).items()})
     return scores, (gt_sem, gt_ins)
 
 
@@ -505,7 +513,7 @@ def run_eval(r) -> None:
     if test.num_frames and test.has_labels:
         preds = _view_predictions(r, params, test, thing, mesh)
         scores, gt = _view_scores(r, preds, test, protocol)
-        metrics.update({k: scores[k] for k in VIEW_KEYS})
+        metrics.update({k: scores[k] for k in VIEW_KEYS}, **scores["mcov_by_class"])
         details.update(pq_th=scores["pq_th"], pq_st=scores["pq_st"], per_class=scores["per_class"])
         for k in range(min(3, test.num_frames)):
             comparisons[test.names[k]] = (
@@ -534,6 +542,7 @@ def run_eval(r) -> None:
     report_metrics = {("pq" if k == "pq_s" else k): v for k, v in metrics.items()}
     write_report(r.dir, {**report_metrics, **details}, timings, protocol=protocol,
                  figures=figures, classes=r.classes, title=f"panrecon_jax: {r.config.name}")
-    out = {k: (100.0 * float(v) if k in PERCENT_KEYS else v) for k, v in metrics.items()}
+    out = {k: (100.0 * float(v) if k in PERCENT_KEYS or k.startswith(CLASS_MCOV) else v)
+           for k, v in metrics.items()}
     wd.write_json(r.path("eval", "metrics.json"), out)
     r.log("  " + ", ".join(f"{k} {v:.2f}" for k, v in out.items() if isinstance(v, float)))

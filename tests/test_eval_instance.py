@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from panrecon_jax.evaluation.instance import coverage
+from panrecon_jax.evaluation.instance import coverage, coverage_by_class
 
 
 def test_coverage_hand_computed_with_and_without_valid_mask():
@@ -40,3 +40,16 @@ def test_no_prediction_covers_nothing_and_no_gt_is_nan():
     assert np.isnan(coverage(gt, np.zeros(3, int))["mcov"])
     with pytest.raises(ValueError, match="same shape"):
         coverage(gt, gt[:2])
+
+
+def test_coverage_by_class_averages_each_class_over_its_own_instances():
+    # GT 1 and 2 are poles (class 7), GT 3 a car (class 4) whose last pixel is labelled pole
+    gt = np.array([1, 1, 2, 2, 3, 3, 3, 3, 0])
+    sem = np.array([7, 7, 7, 7, 4, 4, 4, 7, 1])
+    pred = np.array([5, 5, 0, 0, 6, 6, 6, 6, 6])
+    per = coverage_by_class(pred, gt, sem)
+    # pole 1: IoU 1, pole 2: nothing; the car: #6 has 5 px, 4 on it, IoU 4/5
+    assert per == pytest.approx({7: 0.5, 4: 0.8})
+    assert np.mean([1.0, 0.0, 0.8]) == pytest.approx(coverage(pred, gt)["mcov"])
+    with pytest.raises(ValueError, match="same shape"):
+        coverage_by_class(pred, gt, sem[:-1])

@@ -126,6 +126,10 @@ def test_benchmark_collects_a_run_and_summarizes_seeds(smoke_run):
     assert table["miou"]["std"] == pytest.approx(np.sqrt(2.0))  # sample std of x, x + 2
     md = bench.markdown({"room": table}, "honest", [0, 1])
     assert "| mIoU (path views) (%) |" in md and "± 1.4" in md
+    # each thing class's own mCov (thin classes hide in the mean), in percent, as a row
+    per_class = [k for k in entry if k.startswith("mcov_class_")]
+    assert per_class and all(0 <= entry[k] <= 100 for k in per_class)
+    assert f"| mCov of {per_class[0][len('mcov_class_'):]} (path views) (%) |" in md
 
 
 def test_evaluate_refuses_a_scene_other_than_the_runs(smoke_run):
