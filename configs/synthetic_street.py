@@ -33,6 +33,12 @@ def outdoor(c) -> None:
     # ~160 of its 2048 rays: half of each batch comes from the pixels with depth (street seed
     # 0, stage 1: Chamfer-L1 30.2 -> 16.6 cm, F@5cm 0.42 -> 0.55; 0.75: 15.6 cm, 0.54)
     c.train.depth_ray_share = 0.5
+    # marching cubes at 256 along a 160 m drive is a 65 cm voxel: people, bicycles and poles
+    # were not in the mesh, so the association (on the mesh) had nothing to give them. Street
+    # seed 0's stage-1 field at 256 / 512 / 1024: Chamfer-L1 15.6 / 14.1 / 13.9 cm (at share
+    # 0.75), association mesh mCov 20.1 / 30.3 / 36.7, mesh mIoU 21.4 / 31.8 / 37.5 (share
+    # 0.5), association 15 / 27 / 70 s
+    c.geometry.mesh_resolution = 1024
 
 
 def get_config():
