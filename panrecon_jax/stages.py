@@ -454,6 +454,9 @@ CLASS_MCOV = "mcov_class_"  # + class name: the path views' mCov over that class
 
 def class_key(classes, class_id: int) -> str:
     """metrics.json key of a class's mCov (spaces in the name become underscores)."""
+    if not 1 <= class_id <= len(classes.names):
+        raise ValueError(f"class id {class_id} is not a class of the registry (1.."
+                         f"{len(classes.names)})")
     return CLASS_MCOV + str(classes.names[class_id - 1]).replace(" ", "_")
 PERCENT_KEYS = (*VIEW_KEYS, *(f"offpath_{k}" for k in VIEW_KEYS), "mesh_miou", "mesh_mcov")
 
@@ -477,11 +480,13 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
     pq = panoptic_quality(pred_sem, pred_ins, gt_sem, gt_ins, thing_mask=thing, protocol=protocol)
     sem = semantic_metrics(pred_sem, gt_sem, r.classes.num_classes)
     cov = coverage(pred_ins, gt_ins)
+    by_class = coverage_by_class(pred_ins, gt_ins, gt_sem, cov=cov)
+    for c, v in by_class.items():  # the report's per-class table shows it beside PQ
+        pq["per_class"].setdefault(int(c), {})["mcov"] = v
     scores = dict(pq_s=pq["pq"], sq=pq["sq"], rq=pq["rq"], miou=sem["miou"], macc=sem["macc"],
                   mcov=cov["mcov"], mwcov=cov["mwcov"], pq_th=pq["pq_th"], pq_st=pq["pq_st"],
                   per_class=pq["per_class"],
-                  mcov_by_class={class_key(r.classes, c): v for c, v in
-                                 coverage_by_class(pred_ins, gt_ins, gt_sem).items()})
+                  mcov_by_class={class_key(r.classes, c): v for c, v in by_class.items()})
     return scores, (gt_sem, gt_ins)
 
 
@@ -539,7 +544,8 @@ def run_eval(r) -> None:
                                  "semantic": ply["semantic"], "instance": ply["instance"]}, up=up)
     timings = {s: r.stage_seconds(s) for s in ("perception", "stage1", "association", "stage2",
                                                "export") if r.stage_seconds(s) is not None}
-    report_metrics = {("pq" if k == "pq_s" else k): v for k, v in metrics.items()}
+    report_metrics = {("pq" if k == "pq_s" else k): v for k, v in metrics.items()
+                      if not k.startswith(CLASS_MCOV)}  # in its per-class table (details)
     write_report(r.dir, {**report_metrics, **details}, timings, protocol=protocol,
                  figures=figures, classes=r.classes, title=f"panrecon_jax: {r.config.name}")
     out = {k: (100.0 * float(v) if k in PERCENT_KEYS or k.startswith(CLASS_MCOV) else v)

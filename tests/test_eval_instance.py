@@ -53,3 +53,6 @@ def test_coverage_by_class_averages_each_class_over_its_own_instances():
     assert np.mean([1.0, 0.0, 0.8]) == pytest.approx(coverage(pred, gt)["mcov"])
     with pytest.raises(ValueError, match="same shape"):
         coverage_by_class(pred, gt, sem[:-1])
+    # an instance on unknown (class 0) pixels only has no class to be counted under
+    assert coverage_by_class(np.array([1, 1, 0]), np.array([3, 3, 0]),
+                             np.array([0, 0, 2])) == {}

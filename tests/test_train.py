@@ -266,10 +266,14 @@ def test_a_depth_share_draws_its_rays_from_the_pixels_with_depth_and_only_those(
     flat = (f[-200:] * H + v[-200:]) * W + u[-200:]
     assert len(np.unique(flat)) > 150  # many different depth pixels, not a few repeated
     np.testing.assert_array_equal(np.asarray(mixed["depth"]), sparse.depth[f, v, u])
-    # share 0 draws exactly what the uniform batcher draws, key for key
+    # share 0 draws exactly what the uniform batcher always drew: one randint over all pixels
     _, uniform = draw(sparse.to_device(norm), key, 512, 0)
-    _, plain = jax.jit(sample_batch, static_argnums=2)(coded.to_device(norm), key, 512)
-    np.testing.assert_array_equal(drawn_pixels(uniform), drawn_pixels(plain))
+    flat = np.asarray(jax.random.randint(key, (512,), 0, N * H * W, dtype=jnp.int32))
+    expect = (flat // (H * W), flat % (H * W) // W, flat % W)
+    np.testing.assert_array_equal(np.stack(drawn_pixels(uniform)), np.stack(expect))
+    # the step's count comes from the config: batch_rays x depth_ray_share, rounded
+    spec = step_mod.StepSpec.from_config(make_config(**{"train.depth_ray_share": 0.3}), 1)
+    assert spec.depth_rays == round(spec.batch_rays * 0.3) > 0
     with pytest.raises(ValueError, match="needs pixels with depth"):
         empty = TrainData(rgb=data.rgb, depth=np.zeros_like(data.depth), K=data.K, c2w=data.c2w)
         draw(empty.to_device(norm, depth_pixels=True), key, 512, 200)

@@ -63,25 +63,28 @@ def coverage(pred_inst: np.ndarray, gt_inst: np.ndarray, *,
                 num_gt=int(sel.size), per_gt_iou=best[sel], gt_ids=gt_ids[sel])
 
 
-def coverage_by_class(pred_inst: np.ndarray, gt_inst: np.ndarray, gt_sem: np.ndarray) -> dict:
-    """{class id: mCov in [0, 1] over the GT instances of that class} (thin things such as
-    poles and people hide in the mean over all instances).
+def coverage_by_class(pred_inst: np.ndarray, gt_inst: np.ndarray, gt_sem: np.ndarray, *,
+                      cov: dict | None = None) -> dict:
+    """{class id >= 1: mCov in [0, 1] over the GT instances of that class} (thin things such
+    as poles and people hide in the mean over all instances).
 
     pred_inst, gt_inst, gt_sem: integer ids of one shape; an instance's class is the most
-    frequent GT class over its pixels (or vertices).
+    frequent known GT class (> 0) over its pixels (or vertices); instances on unknown
+    pixels only are left out. cov: coverage(pred_inst, gt_inst) if already computed.
     """
     if np.shape(gt_sem) != np.shape(gt_inst):
         raise ValueError(f"gt_sem {np.shape(gt_sem)} and gt_inst {np.shape(gt_inst)} must "
                          "have the same shape")
-    cov = coverage(pred_inst, gt_inst)
+    cov = coverage(pred_inst, gt_inst) if cov is None else cov
     g = _ids("gt_inst", gt_inst)
     sem = _ids("gt_sem", gt_sem)
-    sel = g > 0
+    sel = (g > 0) & (sem > 0)
     gt_ids, g_idx = np.unique(g[sel], return_inverse=True)
     n_cls = int(sem.max(initial=0)) + 1
     votes = np.bincount(g_idx.reshape(-1) * n_cls + sem[sel], minlength=len(gt_ids) * n_cls)
     cls_of = dict(zip(gt_ids.tolist(), votes.reshape(len(gt_ids), n_cls).argmax(1).tolist()))
     per: dict[int, list[float]] = {}
     for gid, iou in zip(cov["gt_ids"].tolist(), cov["per_gt_iou"].tolist()):
-        per.setdefault(int(cls_of[gid]), []).append(float(iou))
+        if gid in cls_of:
+            per.setdefault(int(cls_of[gid]), []).append(float(iou))
     return {c: float(np.mean(v)) for c, v in sorted(per.items())}
