@@ -274,9 +274,18 @@ def test_a_depth_share_draws_its_rays_from_the_pixels_with_depth_and_only_those(
     # the step's count comes from the config: batch_rays x depth_ray_share, rounded
     spec = step_mod.StepSpec.from_config(make_config(**{"train.depth_ray_share": 0.3}), 1)
     assert spec.depth_rays == round(spec.batch_rays * 0.3) > 0
+    empty = TrainData(rgb=data.rgb, depth=np.zeros_like(data.depth), K=data.K, c2w=data.c2w)
     with pytest.raises(ValueError, match="needs pixels with depth"):
-        empty = TrainData(rgb=data.rgb, depth=np.zeros_like(data.depth), K=data.K, c2w=data.c2w)
         draw(empty.to_device(norm, depth_pixels=True), key, 512, 200)
+
+
+def test_a_depth_share_without_depth_is_refused_before_training(room, tmp_path):
+    data, norm = room
+    empty = TrainData(rgb=data.rgb, depth=np.zeros_like(data.depth), K=data.K, c2w=data.c2w)
+    with pytest.raises(ValueError, match="depth_ray_share=0.5 draws rays from the pixels"):
+        loop.train(make_config(**{"train.depth_ray_share": 0.5}), 1, empty, norm,
+                   tmp_path / "s1", progress=False)
+    assert not list(tmp_path.glob("s1/ckpt/*"))  # nothing was trained
 
 
 def test_bilinear_features_align_pixel_centres():
