@@ -450,6 +450,7 @@ def _read_test_render(folder, name: str, height: int, width: int) -> dict | None
 
 VIEW_KEYS = ("pq_s", "sq", "rq", "miou", "macc", "mcov", "mwcov")  # 2D scores of a view set
 CLASS_MCOV = "mcov_class_"  # + class name: the path views' mCov over that class's instances
+PERCENT_KEYS = (*VIEW_KEYS, *(f"offpath_{k}" for k in VIEW_KEYS), "mesh_miou", "mesh_mcov")
 
 
 def class_key(classes, class_id: int) -> str:
@@ -458,7 +459,6 @@ def class_key(classes, class_id: int) -> str:
         raise ValueError(f"class id {class_id} is not a class of the registry (1.."
                          f"{len(classes.names)})")
     return CLASS_MCOV + str(classes.names[class_id - 1]).replace(" ", "_")
-PERCENT_KEYS = (*VIEW_KEYS, *(f"offpath_{k}" for k in VIEW_KEYS), "mesh_miou", "mesh_mcov")
 
 
 def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tuple]:

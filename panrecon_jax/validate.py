@@ -138,10 +138,13 @@ def config_problems(config) -> list[str]:
     unknown = [s for s in rerun if s not in STAGES]
     if unknown:
         out.append(f"config.pipeline.rerun names unknown stages {unknown}; stages: {list(STAGES)}")
-    share = float(config.export.min_segment_share)
-    if not 0.0 <= share < 1.0:
-        out.append(f"config.export.min_segment_share={share}: expected a share of a view's "
-                   "pixels in [0, 1) (0 = keep every segment)")
+    for key, what in (("export.min_segment_share", "of a view's pixels in [0, 1) (0 = keep "
+                                                   "every segment)"),
+                      ("train.depth_ray_share", "of each batch in [0, 1) drawn from the pixels "
+                                                "with depth (0 = a uniform draw)")):
+        share = _value(config, key)
+        if not 0.0 <= share < 1.0:
+            out.append(f"config.{key}={share!r}: expected a share {what}")
     for key in ("field.grad_samples", "field.label_samples"):
         if int(_value(config, key)) < 0:
             out.append(f"config.{key}={_value(config, key)!r}: expected a count of samples "
@@ -169,10 +172,6 @@ def config_problems(config) -> list[str]:
         out.append(f"config.train.stage2_frozen=True keeps stage 1's geometry fixed, but "
                    f"config.train.stage2_init={config.train.stage2_init!r} starts stage 2 from "
                    "scratch: set stage2_init='stage1' or stage2_frozen=False")
-    share = config.train.depth_ray_share
-    if not 0.0 <= share < 1.0:
-        out.append(f"config.train.depth_ray_share={share!r}: expected a share of each batch in "
-                   "[0, 1) drawn from the pixels with depth (0 = a uniform draw)")
     if not config.train.device_frames_gib >= 0:
         out.append(f"config.train.device_frames_gib={config.train.device_frames_gib!r}: expected "
                    ">= 0 GiB (0 = training frames always on the host)")
