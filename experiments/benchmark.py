@@ -9,12 +9,19 @@ targets are ratios to the straightforward JAX step of the reference configuratio
 (`../shared/bench/straightforward_step.py`, or --calibration PATH), measured in this run:
 once before the sections and once after, so drift on a shared machine shows. Every
 section runs in its own process (clean compile caches, its own peak RSS) under the system
-allocator unless --allocator fast (tcmalloc where installed: a user's machine may lack it).
+allocator as the project sets it up (glibc malloc tuned in-process, panrecon_jax/allocator.py),
+`--allocator untuned` for glibc's own defaults, `--allocator fast` for tcmalloc where installed
+(a user's machine may lack it). The calibration script is the shared one, unchanged, so it runs
+on glibc's defaults; with the system allocator it runs a second time with the same tuning
+(`calibration_tuned`, `ratios_tuned`), which tells the allocator's share of a ratio from the
+code's.
 
-Keys: machine {cpu, cores, python, jax}, allocator, calibration {step_s (the mean of the
-runs), runs [...]}, ratios {reference_step, default_step: calibration step_s / the step's
+Keys: machine {cpu, cores, python, jax}, allocator, malloc_tuning (the mallopt settings the
+sections ran with; {} if none), calibration {step_s (the mean of the runs), runs [...]},
+calibration_tuned, ratios {reference_step, default_step: calibration step_s / the step's
 step_s; reference_step_grad_samples_K: the same with field.grad_samples = K, an option;
-run_in_calibration_steps: the whole run's seconds / calibration step_s}; the field
+run_in_calibration_steps: the whole run's seconds / calibration step_s}, ratios_tuned (the same over
+calibration_tuned); the field
 keys (train_samples_per_s, step_s, compile_s, matmul_gflops, flops_ratio, peak_rss_mib,
 reference{...}) and geometry keys (mesh_extract_s_256, ...) top level; "association" (300k
 vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}.
@@ -44,10 +51,14 @@ SECTIONS = {
 
 
 def section_env(allocator: str) -> dict:
-    """The environment of a measured process: the system allocator, or tcmalloc if asked
-    and installed (PANRECON_SYSTEM_MALLOC stops the scripts re-executing under it)."""
-    env = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
+    """The environment of a measured process: the system allocator (tuned, or glibc's
+    defaults for "untuned"), or tcmalloc if asked and installed (PANRECON_SYSTEM_MALLOC stops
+    the scripts re-executing under it)."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("LD_PRELOAD", "PANRECON_MALLOC_TUNING")}
     env["PANRECON_SYSTEM_MALLOC"] = "1"
+    if allocator == "untuned":
+        env["PANRECON_MALLOC_TUNING"] = "0"
     lib = fast_malloc_library()
     if allocator == "fast" and lib:
         env["LD_PRELOAD"] = lib
@@ -58,8 +69,10 @@ def run_section(name: str, env: dict) -> dict:
     """Run one section's function in a fresh interpreter and parse its JSON."""
     module, fn, kwargs = SECTIONS[name]
     code = (f"import json, sys; sys.path[:0] = [{str(HERE)!r}, {str(HERE.parent)!r}]\n"
+            "from panrecon_jax.allocator import tune_glibc_malloc\n"
+            "tuning = tune_glibc_malloc()\n"
             f"from {module} import {fn}\n"
-            f"print('@@JSON@@' + json.dumps({fn}(**{kwargs!r})))")
+            f"print('@@JSON@@' + json.dumps({{**{fn}(**{kwargs!r}), 'malloc_tuning': tuning}}))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           cwd=HERE.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("@@JSON@@")]
@@ -69,10 +82,18 @@ def run_section(name: str, env: dict) -> dict:
     return json.loads(lines[-1][len("@@JSON@@"):])
 
 
-def run_calibration(script: Path, env: dict) -> dict:
-    """The calibration step's JSON line ({"step_s", "samples_per_s", ...})."""
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                          env=env, cwd=script.parent)
+def run_calibration(script: Path, env: dict, *, tuned: bool = False) -> dict:
+    """The calibration step's JSON line ({"step_s", "samples_per_s", ...}); tuned: the same
+    script after this project's glibc malloc tuning (tune_glibc_malloc) in its process."""
+    cmd = [sys.executable, str(script)]
+    if tuned:
+        cmd = [sys.executable, "-c",
+               f"import runpy, sys; sys.path.insert(0, {str(HERE.parent)!r})\n"
+               "from panrecon_jax.allocator import tune_glibc_malloc\n"
+               "tune_glibc_malloc()\n"
+               f"sys.argv = [{str(script)!r}]; sys.path[0] = {str(script.parent)!r}\n"
+               f"runpy.run_path({str(script)!r}, run_name='__main__')"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=script.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"calibration {script} failed (exit {proc.returncode}):\n"
@@ -93,9 +114,9 @@ def run_default(env: dict, workdir: Path, overrides: list[str]) -> dict:
             "overrides": overrides}
 
 
-def ratios(result: dict) -> dict:
+def ratios(result: dict, calibration: str = "calibration") -> dict:
     """Calibration step_s over each measured step's (and the run's) seconds."""
-    cal = result.get("calibration", {}).get("step_s")
+    cal = result.get(calibration, {}).get("step_s")
     out = {"reference_step": None, "default_step": None, "run_in_calibration_steps": None}
     if not cal:
         return out
@@ -119,7 +140,7 @@ def main() -> None:
                     help="also time the whole default run (experiments/reconstruct.py)")
     ap.add_argument("--run-workdir", default=None,
                     help="the run's workdir (default: a new temporary folder, removed after)")
-    ap.add_argument("--allocator", default="system", choices=("system", "fast"))
+    ap.add_argument("--allocator", default="system", choices=("system", "untuned", "fast"))
     ap.add_argument("--calibration", default=str(CALIBRATION),
                     help="the straightforward step script (JSON line with step_s)")
     ap.add_argument("overrides", nargs="*", help="--config.key=value for the default run "
@@ -134,14 +155,17 @@ def main() -> None:
     import jax
 
     result: dict = {"machine": {**machine(), "jax": jax.__version__},
-                    "allocator": env.get("LD_PRELOAD", "system malloc")}
+                    "allocator": env.get("LD_PRELOAD", "system malloc" + (
+                        ", glibc defaults" if a.allocator == "untuned" else ""))}
     script = Path(a.calibration)
-    runs = []
+    runs, runs_tuned = [], []
 
     def calibrate():
         if script.is_file():
             say(f"calibration step ({script}) ...")
             runs.append(run_calibration(script, env))
+            if a.allocator == "system":
+                runs_tuned.append(run_calibration(script, env, tuned=True))
 
     calibrate()
     for name in names:
@@ -167,6 +191,10 @@ def main() -> None:
         result["calibration"] = {"script": str(script), "step_s": None,
                                  "note": f"{script} not found: no ratios (pass --calibration)"}
     result["ratios"] = ratios(result)
+    if runs_tuned:
+        result["calibration_tuned"] = {
+            "step_s": sum(r["step_s"] for r in runs_tuned) / len(runs_tuned), "runs": runs_tuned}
+        result["ratios_tuned"] = ratios(result, "calibration_tuned")
     print(json.dumps(result, indent=None if a.json else 2))
 
 

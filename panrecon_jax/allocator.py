@@ -1,20 +1,34 @@
-"""Run a script under tcmalloc where the machine has it: 1.4-1.5x on the CPU train step.
+"""A fast allocator for XLA's CPU runtime: tcmalloc where installed, else glibc malloc tuned.
 
-XLA's CPU runtime allocates and frees many short-lived buffers per step; glibc malloc is
-slow at that. The allocator must be preloaded before the process starts, so a script calls
-`reexec_with_fast_malloc()` first thing: it re-executes the same command once with
-LD_PRELOAD set (nothing changes where the library is missing, already preloaded, or
-PANRECON_SYSTEM_MALLOC=1). Install it with `apt-get install libtcmalloc-minimal4`.
+XLA's CPU runtime frees and reallocates buffers of tens of MB every train step. With its
+defaults, glibc malloc serves those from mmap or from per-thread heaps and hands them back
+to the kernel on free, so every step faults in fresh zeroed pages again: about 150k page
+faults and 0.4 s of kernel time per default stage-1 step on a 2-core AMD EPYC, 1.6x the
+step of tcmalloc (docs/method.md, "Allocator").
+
+- `reexec_with_fast_malloc()`, first thing in a script: re-executes the same command once
+  with tcmalloc in LD_PRELOAD (`apt-get install libtcmalloc-minimal4`); where tcmalloc is
+  missing, or with PANRECON_SYSTEM_MALLOC=1, it stays on the system allocator and tunes it.
+- `tune_glibc_malloc()`: one malloc arena, no mmap'd chunks, no trimming (glibc's mallopt,
+  in this process), so freed buffers stay in the heap for the next step. Memory that Python
+  or XLA frees is reused by the process, not returned to the kernel: the resident size
+  stays near its high-water mark, as with tcmalloc. PANRECON_MALLOC_TUNING=0 turns it off.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import sys
 from pathlib import Path
 
 CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4",
               "/usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4")
+# mallopt(3) parameters of glibc's <malloc.h> and the values set: one arena (per-thread
+# heaps were the faulting ones), no chunk by mmap (each free would unmap it), never trim
+# the heap's top (-1 disables trimming)
+GLIBC_TUNING = {"M_ARENA_MAX": (-8, 1), "M_MMAP_MAX": (-4, 0), "M_TRIM_THRESHOLD": (-1, -1)}
 
 
 def fast_malloc_library() -> str | None:
@@ -22,11 +36,44 @@ def fast_malloc_library() -> str | None:
     return next((p for p in CANDIDATES if Path(p).is_file()), None)
 
 
+def _glibc():
+    """The process's C library if it is glibc (has gnu_get_libc_version and mallopt), else None."""
+    name = ctypes.util.find_library("c")
+    if not sys.platform.startswith("linux") or name is None:
+        return None
+    try:
+        libc = ctypes.CDLL(name)
+        libc.gnu_get_libc_version  # noqa: B018 (glibc only; musl lacks it)
+        return libc if hasattr(libc, "mallopt") else None
+    except (OSError, AttributeError):
+        return None
+
+
+def tune_glibc_malloc() -> dict[str, int]:
+    """Apply GLIBC_TUNING with mallopt; returns {name: value} of the settings that took.
+
+    Nothing is done (returns {}) where the C library is not glibc, tcmalloc is preloaded,
+    or PANRECON_MALLOC_TUNING=0. Call it before the first JAX computation: arenas made
+    earlier stay in use.
+    """
+    if os.environ.get("PANRECON_MALLOC_TUNING") == "0" or "tcmalloc" in os.environ.get(
+            "LD_PRELOAD", ""):
+        return {}
+    libc = _glibc()
+    if libc is None:
+        return {}
+    return {name: value for name, (param, value) in GLIBC_TUNING.items()
+            if libc.mallopt(ctypes.c_int(param), ctypes.c_int(value)) == 1}
+
+
 def reexec_with_fast_malloc() -> None:
-    """Replace this process with the same command under tcmalloc (once; no-op if unavailable)."""
+    """Replace this process with the same command under tcmalloc (once); where tcmalloc is
+    missing or PANRECON_SYSTEM_MALLOC=1, tune glibc malloc in this process instead."""
     lib = fast_malloc_library()
-    if (lib is None or os.environ.get("PANRECON_SYSTEM_MALLOC") == "1"
-            or lib in os.environ.get("LD_PRELOAD", "")):
+    if lib is not None and lib in os.environ.get("LD_PRELOAD", ""):
+        return
+    if lib is None or os.environ.get("PANRECON_SYSTEM_MALLOC") == "1":
+        tune_glibc_malloc()
         return
     env = dict(os.environ)
     env["LD_PRELOAD"] = ":".join(p for p in (env.get("LD_PRELOAD"), lib) if p)

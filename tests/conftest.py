@@ -6,6 +6,12 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from panrecon_jax.allocator import tune_glibc_malloc  # noqa: E402
+
+tune_glibc_malloc()  # before any JAX computation: the tests' steps run as fast as the scripts'
 
 import jax  # noqa: E402
 from hypothesis import settings  # noqa: E402
@@ -17,10 +23,8 @@ settings.register_profile("ci", deadline=None, derandomize=True, max_examples=25
 settings.register_profile("dev", deadline=None, max_examples=25)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
-REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 REDKITCHEN = SHARED / "data" / "redkitchen-50"
-sys.path.insert(0, str(REPO))
 
 
 def load_experiment(name: str):

@@ -1,6 +1,13 @@
-"""The tcmalloc re-exec: once, with the library preloaded, never where it is missing."""
+"""The tcmalloc re-exec (once, with the library preloaded, never where it is missing) and the
+glibc malloc tuning where tcmalloc is not used."""
 
+import json
 import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
 
 from panrecon_jax import allocator
 
@@ -34,3 +41,64 @@ def test_no_reexec_without_the_library_or_when_opted_out(monkeypatch):
     monkeypatch.setenv("PANRECON_SYSTEM_MALLOC", "1")
     allocator.reexec_with_fast_malloc()
     assert calls == [] and calls_opt == []
+
+
+def test_the_system_allocator_is_tuned_where_tcmalloc_is_not_used(monkeypatch):
+    tuned = []
+    monkeypatch.setattr(allocator, "tune_glibc_malloc", lambda: tuned.append(1) or {})
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    _record(monkeypatch, None)
+    allocator.reexec_with_fast_malloc()  # no tcmalloc here: tune glibc
+    calls = _record(monkeypatch, "/lib/tcmalloc.so")
+    monkeypatch.setenv("PANRECON_SYSTEM_MALLOC", "1")
+    allocator.reexec_with_fast_malloc()  # opted out of tcmalloc: tune glibc
+    monkeypatch.setenv("LD_PRELOAD", "/lib/tcmalloc.so")
+    allocator.reexec_with_fast_malloc()  # the re-executed child under tcmalloc: nothing
+    assert tuned == [1, 1] and calls == []
+
+
+def test_tuning_is_skipped_when_turned_off_or_under_tcmalloc(monkeypatch):
+    monkeypatch.setenv("PANRECON_MALLOC_TUNING", "0")
+    assert allocator.tune_glibc_malloc() == {}
+    monkeypatch.delenv("PANRECON_MALLOC_TUNING")
+    monkeypatch.setenv("LD_PRELOAD", "/usr/lib/libtcmalloc_minimal.so.4")
+    assert allocator.tune_glibc_malloc() == {}
+
+
+# allocate, touch and free a 64 MiB block n times; print the page faults it took
+_FAULTS = """
+import ctypes, json, resource, sys
+sys.path.insert(0, {repo!r})
+from panrecon_jax.allocator import tune_glibc_malloc
+tuning = tune_glibc_malloc()
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+size, n = 64 << 20, 20
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(n):
+    p = libc.malloc(size)
+    ctypes.memset(p, 1, size)
+    libc.free(p)
+faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+print(json.dumps({{"tuning": tuning, "faults_per_block": faults / n}}))
+"""
+
+
+@pytest.mark.skipif(allocator._glibc() is None, reason="glibc's mallopt only")
+def test_tuned_glibc_keeps_a_freed_block_for_the_next_allocation():
+    """XLA's step frees and reallocates large buffers: untuned, each one is a fresh mmap whose
+    every page faults in again; tuned, the second block reuses the first's pages."""
+    code = _FAULTS.format(repo=str(Path(__file__).resolve().parents[1]))
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD",)}
+
+    def faults(tuning: str) -> dict:
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env={**env, "PANRECON_MALLOC_TUNING": tuning}, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    pages = (64 << 20) // os.sysconf("SC_PAGE_SIZE")
+    untuned, tuned = faults("0"), faults("1")
+    assert untuned["tuning"] == {} and set(tuned["tuning"]) == set(allocator.GLIBC_TUNING)
+    assert untuned["faults_per_block"] > 0.9 * pages  # every page of every block, again
+    assert tuned["faults_per_block"] < 0.1 * pages  # the first block's pages, then none

@@ -26,6 +26,8 @@ def test_sections_run_under_the_system_allocator_unless_fast_is_asked(monkeypatc
     monkeypatch.setenv("LD_PRELOAD", "/some/lib.so")
     env = bench.section_env("system")
     assert "LD_PRELOAD" not in env and env["PANRECON_SYSTEM_MALLOC"] == "1"
+    assert "PANRECON_MALLOC_TUNING" not in env  # the system allocator as the project tunes it
+    assert bench.section_env("untuned")["PANRECON_MALLOC_TUNING"] == "0"  # glibc's defaults
     monkeypatch.setattr(bench, "fast_malloc_library", lambda: "/opt/libtcmalloc.so")
     assert bench.section_env("fast")["LD_PRELOAD"] == "/opt/libtcmalloc.so"
 
@@ -37,6 +39,11 @@ def test_the_calibration_script_is_run_and_its_json_line_parsed(tmp_path):
                       "'PANRECON_SYSTEM_MALLOC')}))\n")
     out = bench.run_calibration(script, bench.section_env("system"))
     assert out == {"step_s": 2.5, "malloc": "1"}
+    # tuned: the same script as __main__ of a process that tuned glibc malloc first
+    script.write_text("import json, sys\nprint(json.dumps({'argv': sys.argv, 'name': __name__, "
+                      "'tuned': 'panrecon_jax.allocator' in sys.modules}))\n")
+    out = bench.run_calibration(script, bench.section_env("system"), tuned=True)
+    assert out == {"argv": [str(script)], "name": "__main__", "tuned": True}
     script.write_text("import sys; sys.exit('no jax here')\n")
     with pytest.raises(RuntimeError, match="no jax here"):
         bench.run_calibration(script, {})
