@@ -17,7 +17,7 @@ on glibc's defaults; with the system allocator it runs a second time with the sa
 code's.
 
 Keys: machine {cpu, cores, python, jax}, allocator, malloc_tuning (the mallopt settings the
-sections ran with; {} if none), calibration {step_s (the mean of the runs), runs [...]},
+sections ran with; {} if none; each calibration_tuned run has its own), calibration {step_s (the mean of the runs), runs [...]},
 calibration_tuned, ratios {reference_step, default_step: calibration step_s / the step's
 step_s; reference_step_grad_samples_K: the same with field.grad_samples = K, an option;
 run_in_calibration_steps: the whole run's seconds / calibration step_s}, ratios_tuned (the same over
@@ -40,7 +40,7 @@ HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE), str(HERE.parent)]  # machine_info; panrecon_jax
 
 from machine_info import machine  # noqa: E402
-from panrecon_jax.allocator import fast_malloc_library  # noqa: E402
+from panrecon_jax.allocator import TUNING_ENV, fast_malloc_library  # noqa: E402
 
 CALIBRATION = HERE.parents[1] / "shared" / "bench" / "straightforward_step.py"
 SECTIONS = {
@@ -52,53 +52,64 @@ SECTIONS = {
 
 def section_env(allocator: str) -> dict:
     """The environment of a measured process: the system allocator (tuned, or glibc's
-    defaults for "untuned"), or tcmalloc if asked and installed (PANRECON_SYSTEM_MALLOC stops
-    the scripts re-executing under it)."""
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("LD_PRELOAD", "PANRECON_MALLOC_TUNING")}
+    defaults for "untuned"), or tcmalloc for "fast" (PANRECON_SYSTEM_MALLOC stops the
+    scripts re-executing under it)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", TUNING_ENV)}
     env["PANRECON_SYSTEM_MALLOC"] = "1"
     if allocator == "untuned":
-        env["PANRECON_MALLOC_TUNING"] = "0"
+        env[TUNING_ENV] = "0"
     lib = fast_malloc_library()
     if allocator == "fast" and lib:
         env["LD_PRELOAD"] = lib
     return env
 
 
-def run_section(name: str, env: dict) -> dict:
-    """Run one section's function in a fresh interpreter and parse its JSON."""
-    module, fn, kwargs = SECTIONS[name]
-    code = (f"import json, sys; sys.path[:0] = [{str(HERE)!r}, {str(HERE.parent)!r}]\n"
+TUNING_TAG = "@@TUNING@@"  # the prelude's line: the mallopt settings that took
+
+
+def _tuned_prelude(path: Path) -> str:
+    """Python source that puts path and the project first on sys.path and tunes glibc malloc
+    (a no-op under tcmalloc or PANRECON_MALLOC_TUNING=0), printing what took."""
+    return (f"import json, sys; sys.path[:0] = [{str(path)!r}, {str(HERE.parent)!r}]\n"
             "from panrecon_jax.allocator import tune_glibc_malloc\n"
-            "tuning = tune_glibc_malloc()\n"
-            f"from {module} import {fn}\n"
-            f"print('@@JSON@@' + json.dumps({{**{fn}(**{kwargs!r}), 'malloc_tuning': tuning}}))")
+            f"print({TUNING_TAG!r} + json.dumps(tune_glibc_malloc()), flush=True)\n")
+
+
+def _tuning_of(stdout: str) -> dict:
+    lines = [ln for ln in stdout.splitlines() if ln.startswith(TUNING_TAG)]
+    return json.loads(lines[-1][len(TUNING_TAG):]) if lines else {}
+
+
+def run_section(name: str, env: dict) -> dict:
+    """Run one section's function in a fresh interpreter and parse its JSON (with the
+    process's malloc_tuning)."""
+    module, fn, kwargs = SECTIONS[name]
+    code = (_tuned_prelude(HERE) + f"from {module} import {fn}\n"
+            f"print('@@JSON@@' + json.dumps({fn}(**{kwargs!r})))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           cwd=HERE.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("@@JSON@@")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"benchmark section {name!r} failed (exit {proc.returncode}):\n"
                            f"{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("@@JSON@@"):])
+    return {**json.loads(lines[-1][len("@@JSON@@"):]), "malloc_tuning": _tuning_of(proc.stdout)}
 
 
 def run_calibration(script: Path, env: dict, *, tuned: bool = False) -> dict:
     """The calibration step's JSON line ({"step_s", "samples_per_s", ...}); tuned: the same
-    script after this project's glibc malloc tuning (tune_glibc_malloc) in its process."""
+    script as __main__ of a process that tuned glibc malloc first (+ its malloc_tuning)."""
     cmd = [sys.executable, str(script)]
     if tuned:
-        cmd = [sys.executable, "-c",
-               f"import runpy, sys; sys.path.insert(0, {str(HERE.parent)!r})\n"
-               "from panrecon_jax.allocator import tune_glibc_malloc\n"
-               "tune_glibc_malloc()\n"
-               f"sys.argv = [{str(script)!r}]; sys.path[0] = {str(script.parent)!r}\n"
+        cmd = [sys.executable, "-c", _tuned_prelude(script.parent)
+               + f"import runpy; sys.argv = [{str(script)!r}]\n"
                f"runpy.run_path({str(script)!r}, run_name='__main__')"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=script.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"calibration {script} failed (exit {proc.returncode}):\n"
                            f"{proc.stderr[-3000:]}")
-    return json.loads(lines[-1])
+    out = json.loads(lines[-1])
+    return {**out, "malloc_tuning": _tuning_of(proc.stdout)} if tuned else out
 
 
 def run_default(env: dict, workdir: Path, overrides: list[str]) -> dict:
@@ -151,6 +162,9 @@ def main() -> None:
     if bad:
         ap.error(f"unknown sections {bad}; choose from {list(SECTIONS)}")
     say = (lambda m: None) if a.json else (lambda m: print(m, file=sys.stderr, flush=True))
+    if a.allocator == "fast" and fast_malloc_library() is None:
+        ap.error("--allocator fast: no tcmalloc on this machine "
+                 "(apt-get install libtcmalloc-minimal4)")
     env = section_env(a.allocator)
     import jax
 
@@ -171,6 +185,7 @@ def main() -> None:
     for name in names:
         say(f"running {name} ...")
         section = run_section(name, env)
+        result["malloc_tuning"] = section.pop("malloc_tuning")  # the same in every section
         if name == "association":
             result["association"] = section
         else:
@@ -184,16 +199,17 @@ def main() -> None:
             with tempfile.TemporaryDirectory(prefix="panrecon_bench_run_") as tmp:
                 result["run"] = run_default(env, Path(tmp), a.overrides)
     calibrate()
+    def mean_step(rs):
+        return sum(r["step_s"] for r in rs) / len(rs)
+
     if runs:
-        step_s = sum(r["step_s"] for r in runs) / len(runs)
-        result["calibration"] = {"script": str(script), "step_s": step_s, "runs": runs}
+        result["calibration"] = {"script": str(script), "step_s": mean_step(runs), "runs": runs}
     else:
         result["calibration"] = {"script": str(script), "step_s": None,
                                  "note": f"{script} not found: no ratios (pass --calibration)"}
     result["ratios"] = ratios(result)
     if runs_tuned:
-        result["calibration_tuned"] = {
-            "step_s": sum(r["step_s"] for r in runs_tuned) / len(runs_tuned), "runs": runs_tuned}
+        result["calibration_tuned"] = {"step_s": mean_step(runs_tuned), "runs": runs_tuned}
         result["ratios_tuned"] = ratios(result, "calibration_tuned")
     print(json.dumps(result, indent=None if a.json else 2))
 

@@ -2,13 +2,13 @@
 
 XLA's CPU runtime frees and reallocates buffers of tens of MB every train step. With its
 defaults, glibc malloc serves those from mmap or from per-thread heaps and hands them back
-to the kernel on free, so every step faults in fresh zeroed pages again: about 150k page
-faults and 0.4 s of kernel time per default stage-1 step on a 2-core AMD EPYC, 1.6x the
-step of tcmalloc (docs/method.md, "Allocator").
+to the kernel on free, so every step faults in fresh zeroed pages again (measured in
+docs/method.md, "Allocator").
 
-- `reexec_with_fast_malloc()`, first thing in a script: re-executes the same command once
-  with tcmalloc in LD_PRELOAD (`apt-get install libtcmalloc-minimal4`); where tcmalloc is
-  missing, or with PANRECON_SYSTEM_MALLOC=1, it stays on the system allocator and tunes it.
+- `reexec_with_fast_malloc()`, first thing in an entry point (experiments/reconstruct.py,
+  experiments/heldout_depth.py): re-executes the same command once with tcmalloc in
+  LD_PRELOAD (`apt-get install libtcmalloc-minimal4`); where tcmalloc is missing, or with
+  PANRECON_SYSTEM_MALLOC=1, it stays on the system allocator and tunes it.
 - `tune_glibc_malloc()`: one malloc arena, no mmap'd chunks, no trimming (glibc's mallopt,
   in this process), so freed buffers stay in the heap for the next step. Memory that Python
   or XLA frees is reused by the process, not returned to the kernel: the resident size
@@ -18,7 +18,6 @@ step of tcmalloc (docs/method.md, "Allocator").
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 from pathlib import Path
@@ -29,6 +28,9 @@ CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4",
 # heaps were the faulting ones), no chunk by mmap (each free would unmap it), never trim
 # the heap's top (-1 disables trimming)
 GLIBC_TUNING = {"M_ARENA_MAX": (-8, 1), "M_MMAP_MAX": (-4, 0), "M_TRIM_THRESHOLD": (-1, -1)}
+TUNING_ENV = "PANRECON_MALLOC_TUNING"  # "0": keep glibc's defaults
+# a preloaded allocator replaces glibc's malloc, so mallopt would tune nothing in use
+PRELOADED_ALLOCATORS = ("tcmalloc", "jemalloc", "mimalloc")
 
 
 def fast_malloc_library() -> str | None:
@@ -37,27 +39,27 @@ def fast_malloc_library() -> str | None:
 
 
 def _glibc():
-    """The process's C library if it is glibc (has gnu_get_libc_version and mallopt), else None."""
-    name = ctypes.util.find_library("c")
-    if not sys.platform.startswith("linux") or name is None:
+    """The process's C library if it is glibc (confstr names a GNU libc version), else None."""
+    if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(name)
-        libc.gnu_get_libc_version  # noqa: B018 (glibc only; musl lacks it)
+        if not os.confstr("CS_GNU_LIBC_VERSION"):
+            return None
+        libc = ctypes.CDLL("libc.so.6")
         return libc if hasattr(libc, "mallopt") else None
-    except (OSError, AttributeError):
+    except (OSError, ValueError, AttributeError):
         return None
 
 
 def tune_glibc_malloc() -> dict[str, int]:
     """Apply GLIBC_TUNING with mallopt; returns {name: value} of the settings that took.
 
-    Nothing is done (returns {}) where the C library is not glibc, tcmalloc is preloaded,
-    or PANRECON_MALLOC_TUNING=0. Call it before the first JAX computation: arenas made
-    earlier stay in use.
+    Nothing is done (returns {}) where the C library is not glibc, another allocator is
+    preloaded, or PANRECON_MALLOC_TUNING=0. Call it before the first JAX computation: arenas
+    made earlier stay in use.
     """
-    if os.environ.get("PANRECON_MALLOC_TUNING") == "0" or "tcmalloc" in os.environ.get(
-            "LD_PRELOAD", ""):
+    preload = os.environ.get("LD_PRELOAD", "")
+    if os.environ.get(TUNING_ENV) == "0" or any(a in preload for a in PRELOADED_ALLOCATORS):
         return {}
     libc = _glibc()
     if libc is None:

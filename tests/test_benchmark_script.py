@@ -6,9 +6,13 @@ import sys
 
 import pytest
 
+from panrecon_jax import allocator
 from tests.conftest import load_experiment
 
 bench = load_experiment("benchmark")
+# what a tuned process reports: every setting on glibc, nothing elsewhere
+TUNING = ({k: v for k, (_, v) in allocator.GLIBC_TUNING.items()}
+          if allocator._glibc() is not None else {})
 
 
 def test_ratios_are_the_calibration_step_over_each_measured_time():
@@ -24,6 +28,7 @@ def test_ratios_are_the_calibration_step_over_each_measured_time():
 
 def test_sections_run_under_the_system_allocator_unless_fast_is_asked(monkeypatch):
     monkeypatch.setenv("LD_PRELOAD", "/some/lib.so")
+    monkeypatch.setenv("PANRECON_MALLOC_TUNING", "0")  # a caller's opt-out is not inherited
     env = bench.section_env("system")
     assert "LD_PRELOAD" not in env and env["PANRECON_SYSTEM_MALLOC"] == "1"
     assert "PANRECON_MALLOC_TUNING" not in env  # the system allocator as the project tunes it
@@ -40,23 +45,33 @@ def test_the_calibration_script_is_run_and_its_json_line_parsed(tmp_path):
     out = bench.run_calibration(script, bench.section_env("system"))
     assert out == {"step_s": 2.5, "malloc": "1"}
     # tuned: the same script as __main__ of a process that tuned glibc malloc first
-    script.write_text("import json, sys\nprint(json.dumps({'argv': sys.argv, 'name': __name__, "
-                      "'tuned': 'panrecon_jax.allocator' in sys.modules}))\n")
+    script.write_text("import json, sys\nprint(json.dumps({'argv': sys.argv, 'name': __name__}))\n")
     out = bench.run_calibration(script, bench.section_env("system"), tuned=True)
-    assert out == {"argv": [str(script)], "name": "__main__", "tuned": True}
+    assert out == {"argv": [str(script)], "name": "__main__", "malloc_tuning": TUNING}
+    out = bench.run_calibration(script, bench.section_env("untuned"), tuned=True)
+    assert out["malloc_tuning"] == {}
     script.write_text("import sys; sys.exit('no jax here')\n")
     with pytest.raises(RuntimeError, match="no jax here"):
         bench.run_calibration(script, {})
 
 
+def test_a_section_runs_in_its_own_process_and_reports_its_tuning(monkeypatch):
+    monkeypatch.setitem(bench.SECTIONS, "machine", ("machine_info", "machine", {}))
+    out = bench.run_section("machine", bench.section_env("system"))
+    assert out["cores"] >= 1 and out["malloc_tuning"] == TUNING
+    assert bench.run_section("machine", bench.section_env("untuned"))["malloc_tuning"] == {}
+
+
 def test_main_without_the_calibration_script_says_why_and_gives_no_ratios(tmp_path, monkeypatch,
                                                                           capsys):
-    monkeypatch.setattr(bench, "run_section", lambda name, env: {"step_s": 1.0,
-                                                                 "reference": {"step_s": 2.0}})
+    monkeypatch.setattr(bench, "run_section", lambda name, env: {
+        "step_s": 1.0, "reference": {"step_s": 2.0}, "malloc_tuning": {"M_ARENA_MAX": 1}})
     monkeypatch.setattr(sys, "argv", ["benchmark.py", "--json", "--only=field",
                                       f"--calibration={tmp_path / 'missing.py'}"])
     bench.main()
     out = json.loads(capsys.readouterr().out)
     assert out["calibration"]["step_s"] is None and "not found" in out["calibration"]["note"]
     assert out["ratios"]["reference_step"] is None
+    assert out["malloc_tuning"] == {"M_ARENA_MAX": 1} and "malloc_tuning" not in out.get(
+        "reference", {})
     assert out["machine"]["cores"] >= 1 and "cpu" in out["machine"]
