@@ -26,8 +26,8 @@ def outdoor(c) -> None:
     # stage 2 keeps refining the street's geometry (seed 0: Chamfer 46.7 cm after stage 1,
     # 43.9 after stage 2); a frozen stage 2 is not yet measured on the street
     c.train.stage2_frozen = False
-    # the gradient at the 16 heaviest samples is measured on the room only; the street keeps
-    # every sample until it is measured there
+    # every sample's gradient: at the 16 heaviest (the room's default) street seed 0 ran
+    # 794 -> 660 s but its Chamfer-L1 went 14.4 -> 21.1 cm (Acc 9.5 -> 20.0; docs/method.md)
     c.field.grad_samples = 0
     # LiDAR depth covers ~8 % of the pixels, so a uniform batch gave the depth and SDF losses
     # ~160 of its 2048 rays: half of each batch comes from the pixels with depth (street seed
