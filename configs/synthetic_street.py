@@ -23,8 +23,8 @@ def outdoor(c) -> None:
     c.field.sdf_init = "ground_plane"  # no sphere in the box holds a 160 m drive's cameras
     c.field.background = "sky"  # no depth returns from the sky, but it has a colour
     c.association.visibility_tol_m = 0.3
-    # stage 2 keeps refining the street's geometry (seed 0: Chamfer 46.7 cm after stage 1,
-    # 43.9 after stage 2); a frozen stage 2 is not yet measured on the street
+    # stage 2 keeps refining the street's geometry: frozen, seeds 0-2 lose 0.1-0.8 points on
+    # every label mean for a 200 s shorter stage 2 (docs/method.md)
     c.train.stage2_frozen = False
     # every sample's gradient: at the 16 heaviest (the room's default) street seed 0 ran
     # 794 -> 660 s but its Chamfer-L1 went 14.4 -> 21.1 cm (Acc 9.5 -> 20.0; docs/method.md)
