@@ -17,11 +17,11 @@ on glibc's defaults; with the system allocator it runs a second time with the sa
 code's.
 
 Keys: machine {cpu, cores, python, jax}, allocator, malloc_tuning (the mallopt settings the
-sections ran with; {} if none; each calibration_tuned run has its own), calibration {step_s (the mean of the runs), runs [...]},
-calibration_tuned, ratios {reference_step, default_step: calibration step_s / the step's
-step_s; reference_step_grad_samples_K: the same with field.grad_samples = K, an option;
-run_in_calibration_steps: the whole run's seconds / calibration step_s}, ratios_tuned (the same over
-calibration_tuned); the field
+sections ran with; {} if none; each calibration_tuned run has its own), calibration
+{step_s (the mean of the runs), runs [...]}, calibration_tuned, ratios {reference_step,
+default_step: calibration step_s / the step's step_s; reference_step_grad_samples_K: the
+same with field.grad_samples = K, an option; run_in_calibration_steps: the whole run's
+seconds / calibration step_s}, ratios_tuned (the same over calibration_tuned); the field
 keys (train_samples_per_s, step_s, compile_s, matmul_gflops, flops_ratio, peak_rss_mib,
 reference{...}) and geometry keys (mesh_extract_s_256, ...) top level; "association" (300k
 vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}.
@@ -199,6 +199,7 @@ def main() -> None:
             with tempfile.TemporaryDirectory(prefix="panrecon_bench_run_") as tmp:
                 result["run"] = run_default(env, Path(tmp), a.overrides)
     calibrate()
+
     def mean_step(rs):
         return sum(r["step_s"] for r in rs) / len(rs)
 

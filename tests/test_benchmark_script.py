@@ -45,7 +45,8 @@ def test_the_calibration_script_is_run_and_its_json_line_parsed(tmp_path):
     out = bench.run_calibration(script, bench.section_env("system"))
     assert out == {"step_s": 2.5, "malloc": "1"}
     # tuned: the same script as __main__ of a process that tuned glibc malloc first
-    script.write_text("import json, sys\nprint(json.dumps({'argv': sys.argv, 'name': __name__}))\n")
+    script.write_text("import json, sys\n"
+                      "print(json.dumps({'argv': sys.argv, 'name': __name__}))\n")
     out = bench.run_calibration(script, bench.section_env("system"), tuned=True)
     assert out == {"argv": [str(script)], "name": "__main__", "malloc_tuning": TUNING}
     out = bench.run_calibration(script, bench.section_env("untuned"), tuned=True)
