@@ -52,6 +52,31 @@ def test_raster_equals_brute_force_ray_casting():
     assert (got > 0).sum() > 20 and (got == 0).any()
 
 
+def test_faces_culled_before_the_raster_are_those_that_cover_no_pixel_centre():
+    # the culling decides on per-vertex integers: a face larger than the image with every
+    # vertex outside it, tiny faces around or between pixel centres, faces beside and behind
+    # the camera must all come out as the brute-force ray cast has them
+    rng = np.random.default_rng(1)
+    big = np.array([[-40.0, -30.0, 4.0], [40.0, -30.0, 4.5], [0.0, 40.0, 5.0]])
+    at = np.array([13.0, 9.0]) - K[:2, 2]  # pixel centre (13, 9), 2 m out: (1.0, 0.6) m
+    tiny_on = np.column_stack([np.array([[-0.01, -0.01], [0.02, -0.01], [0.0, 0.02]])
+                               + at / K[0, 0] * 2.0, np.full(3, 2.0)])  # a tenth of a pixel
+    tiny_off = tiny_on + np.array([0.1, 0.1, 0.0])  # half a pixel over: between the centres
+    beside = big + np.array([200.0, 0.0, 0.0])
+    behind = big * np.array([1.0, 1.0, -1.0])
+    n = 60  # small random faces in front, some far and smaller than a pixel
+    pts = np.column_stack([rng.uniform(-6, 6, n), rng.uniform(-4, 4, n), rng.uniform(1, 30, n)])
+    small = (pts[:, None] + rng.normal(0, 0.05, (n, 3, 3))).reshape(-1, 3)
+    v = np.vstack([big, tiny_on, tiny_off, beside, behind, small])
+    faces = np.arange(len(v)).reshape(-1, 3)
+    got = visibility.mesh_depth(v, faces, K, C2W, (H, W))
+    want = _brute_force(v, faces, 0.05)
+    assert (~np.isclose(got, want, atol=1e-4)).sum() <= 2
+    assert got[9, 13] == pytest.approx(2.0, abs=1e-3)  # the tiny face holds that centre
+    assert got[10, 14] != pytest.approx(2.0, abs=1e-3)  # the one beside it holds none
+    assert (got > 0).all()  # the big face covers every pixel centre
+
+
 def test_a_face_behind_another_is_occluded_and_sky_stays_zero():
     # a small near triangle in front of a large far one; the image corners see neither
     far = np.array([[-3.0, -2.0, 5.0], [3.0, -2.0, 5.0], [0.0, 2.0, 5.0]])

@@ -87,6 +87,30 @@ def _project(vertices, K: np.ndarray, c2w: np.ndarray):
     return idx, u, v, z
 
 
+def _faces_in_view(faces: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray,
+                   shape: tuple[int, int], near_m: float) -> np.ndarray:
+    """int64 [F', 3]: the faces whose image bounding box holds a pixel centre of the (H, W)
+    image, every vertex beyond near_m. Decided from small integers per vertex (the clipped
+    ceil and floor of u and v), so the per-face work is gathers of int16: most of a street's
+    1.5M faces lie behind or beside each camera or are far and smaller than a pixel.
+    u, v float [V] image coordinates; z float [V] m; faces int [F, 3]."""
+    h, w = shape
+    near = z <= near_m
+    lo_u = np.clip(np.ceil(u), 0, w).astype(np.int16)
+    hi_u = np.clip(np.floor(u), -1, w - 1).astype(np.int16)
+    lo_v = np.clip(np.ceil(v), 0, h).astype(np.int16)
+    hi_v = np.clip(np.floor(v), -1, h - 1).astype(np.int16)
+    corners = [np.ascontiguousarray(faces[:, k]) for k in range(3)]
+    behind = near[corners[0]] | near[corners[1]] | near[corners[2]]
+
+    def spans(lo, hi):
+        first = np.minimum(np.minimum(lo[corners[0]], lo[corners[1]]), lo[corners[2]])
+        last = np.maximum(np.maximum(hi[corners[0]], hi[corners[1]]), hi[corners[2]])
+        return last >= first
+
+    return faces[spans(lo_u, hi_u) & spans(lo_v, hi_v) & ~behind].astype(np.int64)
+
+
 def mesh_depth(vertices, faces: np.ndarray, K: np.ndarray, c2w: np.ndarray,
                shape: tuple[int, int], *, near_m: float = 0.05,
                chunk: int = 1 << 21) -> np.ndarray:
@@ -111,8 +135,7 @@ def mesh_depth(vertices, faces: np.ndarray, K: np.ndarray, c2w: np.ndarray,
     zs = np.maximum(z, 1e-9)
     u = (K[0, 0] * xc + K[0, 1] * yc) / zs + K[0, 2]
     v = (K[1, 0] * xc + K[1, 1] * yc) / zs + K[1, 2]
-    f = np.asarray(faces, np.int64).reshape(-1, 3)
-    f = f[(z[f] > near_m).all(1)]
+    f = _faces_in_view(np.asarray(faces).reshape(-1, 3), u, v, z, shape, near_m)
     fu, fv, fz = u[f], v[f], z[f]  # [F, 3] each
     area = ((fu[:, 1] - fu[:, 0]) * (fv[:, 2] - fv[:, 0])
             - (fu[:, 2] - fu[:, 0]) * (fv[:, 1] - fv[:, 0]))
