@@ -23,9 +23,11 @@ def outdoor(c) -> None:
     c.field.sdf_init = "ground_plane"  # no sphere in the box holds a 160 m drive's cameras
     c.field.background = "sky"  # no depth returns from the sky, but it has a colour
     c.association.visibility_tol_m = 0.3
-    # stage 2 keeps refining the street's geometry: frozen, seeds 0-2 lose 0.1-0.8 points on
-    # every label mean for a 200 s shorter stage 2 (docs/method.md)
-    c.train.stage2_frozen = False
+    # stage 2 on stage 1's fixed geometry (the room's default) at twice the room's steps: a
+    # frozen step is 0.18 s against 0.72 s, so street seeds 0-2 take stage 2 in ~130 s instead
+    # of ~270 s (docs/method.md); every label mean within its seeds' spread of the trained one
+    c.train.stage2_frozen = True
+    c.train.stage2_steps = 760
     # every sample's gradient: at the 16 heaviest (the room's default) street seed 0 ran
     # 794 -> 660 s but its Chamfer-L1 went 14.4 -> 21.1 cm (Acc 9.5 -> 20.0; docs/method.md)
     c.field.grad_samples = 0
