@@ -248,6 +248,12 @@ def get_config() -> ml_collections.ConfigDict:
     a.negative_min_labelled = 0.5  # nodes mostly on unknown pixels cast no -1 votes (ours)
     a.outside_max_overlap = 0.1  # U at most this counts as outside a mask for -1 votes (ours; paper: 0)
     a.min_edge_votes = 2  # an edge needs this many +1s besides a positive total (ours; paper: 1)
+    # stuff classes whose surfaces face up (comma-separated names; "" = off; names not in the
+    # class list are ignored): a superface of one of them that faces sideways or down (mean
+    # normal . up below up_facing_min_cosine) joins the thing instance it borders most (ours;
+    # room seeds 0-2: seat undersides and legs voted floor; association/orientation.py)
+    a.up_facing_stuff = "floor"
+    a.up_facing_min_cosine = 0.0
     a.node_output = "vote"  # superface ids: vote of the associated 2D ids (ours) | clusters: graph clusters
     a.vote_min_share = 0.2  # the voted id must cover this share of a superface's labelled pixels (ours)
     a.pixel_stride = 1  # association reads every k-th pixel (ours; 1 is fast enough at 640x480)

@@ -271,7 +271,7 @@ def run_stage2(r) -> None:
 # ---- export -----------------------------------------------------------------------------
 def run_export(r) -> None:
     """Panoptic mesh (+ coloured variants, GLB), point cloud, renders, classes.json."""
-    from panrecon_jax.export.figures import up_from_cameras
+    from panrecon_jax.data.camera import up_from_cameras
     from panrecon_jax.export.stage import write_exports
     from panrecon_jax.geometry.mesh import save_mesh_ply
     from panrecon_jax.geometry.views import surface_render_fn, vertex_labels
@@ -493,7 +493,7 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
 def run_eval(r) -> None:
     """Held-out test views rendered from the final field, and the exported mesh, against GT."""
     from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids
-    from panrecon_jax.export.figures import up_from_cameras
+    from panrecon_jax.data.camera import up_from_cameras
     from panrecon_jax.export.meshes import read_labelled_ply
     from panrecon_jax.export.report import make_figures, write_report
 

@@ -179,6 +179,10 @@ def config_problems(config) -> list[str]:
     if not 0.0 <= share <= 1.0:
         out.append(f"config.association.class_vote_min_share={share!r}: expected a share in "
                    "[0, 1] (0 = the paper's vote, always)")
+    cos = config.association.up_facing_min_cosine
+    if not -1.0 <= cos <= 1.0:
+        out.append(f"config.association.up_facing_min_cosine={cos!r}: expected a cosine in "
+                   "[-1, 1] (0 = a superface facing sideways or down is not up-facing stuff)")
     if d.first_frame and d.source != "kitti360":
         out.append(f"config.data.first_frame={d.first_frame!r} selects a kitti360 segment; "
                    f"config.data.source={d.source!r} has no segments (set it to 0)")

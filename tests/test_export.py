@@ -10,6 +10,7 @@ import trimesh
 from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
+from panrecon_jax.data.camera import up_from_cameras
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.export import figures, meshes, palettes, renders, report
 from panrecon_jax.workdir import read_image, read_json
@@ -386,9 +387,9 @@ def test_up_from_cameras_snaps_to_the_nearest_axis_only_when_close():
         c2w = np.tile(np.eye(4), (3, 1, 1))
         c2w[:, :3, :3] = R
         return c2w
-    np.testing.assert_allclose(figures.up_from_cameras(cams(0.0)), [0, 0, 1], atol=1e-12)
-    np.testing.assert_array_equal(figures.up_from_cameras(cams(8.0)), [0, 0, 1])
-    up = figures.up_from_cameras(cams(30.0))
+    np.testing.assert_allclose(up_from_cameras(cams(0.0)), [0, 0, 1], atol=1e-12)
+    np.testing.assert_array_equal(up_from_cameras(cams(8.0)), [0, 0, 1])
+    up = up_from_cameras(cams(30.0))
     np.testing.assert_allclose(up, [0, np.sin(np.radians(30)), np.cos(np.radians(30))],
                                atol=1e-12)
 

@@ -3,8 +3,10 @@
 Graph method (paper; docs/method.md): superfaces (association/superfaces.py) -> coverage
 renders counted against every frame's masks (graph.observe) -> vote graph and clusters
 (graph.vote, graph.cluster) -> Hungarian 2D/3D matching by IoU (matching.match_masks) ->
-class vote and label rewrite (matching). 3D instances no mask matches are dropped, and ids are
-renumbered 1..N by decreasing vertex count. The per-vertex output (`node_output`): "vote"
+class vote and label rewrite (matching) -> superfaces of an up-facing stuff class (a floor)
+that face sideways or down join their thing neighbour (orientation). 3D instances no mask
+matches are dropped, and ids are renumbered 1..N by decreasing vertex count (before the
+orientation step, which leaves the frames' ids alone). The per-vertex output (`node_output`): "vote"
 (default, ours) gives every superface the associated 2D id most of its pixels carry over all
 frames (the graph decides the ids, the masks the extent: thin parts that the clusters cut
 off, e.g. chair legs, come back), "clusters" the graph clusters themselves. The tracking
@@ -23,8 +25,9 @@ from typing import Sequence
 
 import numpy as np
 
-from panrecon_jax.association import (graph, gt_boxes, linear_assignment, matching, superfaces,
-                                      tracking, visibility)
+from panrecon_jax.association import (graph, gt_boxes, linear_assignment, matching,
+                                      orientation, superfaces, tracking, visibility)
+from panrecon_jax.data.camera import up_from_cameras
 from panrecon_jax.streaming import LazySequence
 from panrecon_jax.perception.labels import FrameLabels
 
@@ -208,6 +211,14 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
         obs.mask_score, seg_size.astype(np.float64), labels, thing, class_vote, vote_share)
     node_class = np.where(node_new > 0, cls[node_new],
                           matching.stuff_class(obs.node_semantic, thing))
+    up_facing = orientation.up_facing_classes(classes.names, config_assoc.up_facing_stuff)
+    if up_facing.any():
+        up_cos = orientation.node_up_cosine(segment, normals, up_from_cameras(c2w),
+                                            obs.num_nodes)
+        node_new, node_class, stats["misoriented_stuff_joined"] = \
+            orientation.join_misoriented_stuff(
+                node_new, node_class, cls, segment, edges, up_cos, up_facing,
+                min_cosine=float(config_assoc.up_facing_min_cosine))
     stats["time_graph_match_s"] = time.perf_counter() - t1
     stats.update(superfaces=int(obs.num_nodes), masks=int(obs.mask_frame.size),
                  edges_voted=int(votes.edge_a.size),

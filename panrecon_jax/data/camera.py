@@ -72,3 +72,22 @@ def visible(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth: np.ndarra
         d = np.where(d > 0, d, fb)
     seen = inside & (d > 0) & (np.abs(z - d) <= tol)
     return seen, np.where(seen, pix, -1)
+
+
+def up_from_cameras(c2w: np.ndarray, *, snap_deg: float = 10.0) -> np.ndarray:
+    """float [3] world up from OpenCV poses c2w [N, 4, 4]: the mean camera -y axis.
+
+    Within snap_deg of a world axis it snaps to that axis: scans are mostly axis-aligned
+    (z-up ScanNet, KITTI-360) and cameras tilt, so the mean is a few degrees off.
+    """
+    c2w = np.asarray(c2w, np.float64)
+    up = -c2w[:, :3, 1].mean(0)
+    norm = np.linalg.norm(up)
+    if not np.isfinite(norm) or norm < 1e-6:
+        raise ValueError("up_from_cameras: camera up axes cancel out; pass `up` explicitly")
+    up = up / norm
+    axis = np.zeros(3)
+    axis[np.argmax(np.abs(up))] = np.sign(up[np.argmax(np.abs(up))])
+    if np.degrees(np.arccos(np.clip(up @ axis, -1.0, 1.0))) <= snap_deg:
+        return axis
+    return up

@@ -85,25 +85,6 @@ def comparison_figure(gt: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarra
     return image_grid(rows, column_titles=("GT", "prediction"))
 
 
-def up_from_cameras(c2w: np.ndarray, *, snap_deg: float = 10.0) -> np.ndarray:
-    """float [3] world up from OpenCV poses c2w [N, 4, 4]: the mean camera -y axis.
-
-    Within snap_deg of a world axis it snaps to that axis: scans are mostly axis-aligned
-    (z-up ScanNet, KITTI-360) and cameras tilt, so the mean is a few degrees off.
-    """
-    c2w = np.asarray(c2w, np.float64)
-    up = -c2w[:, :3, 1].mean(0)
-    norm = np.linalg.norm(up)
-    if not np.isfinite(norm) or norm < 1e-6:
-        raise ValueError("up_from_cameras: camera up axes cancel out; pass `up` explicitly")
-    up = up / norm
-    axis = np.zeros(3)
-    axis[np.argmax(np.abs(up))] = np.sign(up[np.argmax(np.abs(up))])
-    if np.degrees(np.arccos(np.clip(up @ axis, -1.0, 1.0))) <= snap_deg:
-        return axis
-    return up
-
-
 def _basis(up: np.ndarray) -> np.ndarray:
     """float [3, 3] rows (right, forward, up), right-handed, for a top-down view along -up."""
     up = np.asarray(up, np.float64)
