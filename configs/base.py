@@ -254,6 +254,7 @@ def get_config() -> ml_collections.ConfigDict:
     # room seeds 0-2: seat undersides and legs voted floor; association/orientation.py)
     a.up_facing_stuff = "floor"
     a.up_facing_min_cosine = 0.0
+    a.up_facing_rounds = 3  # rounds of joining, so a chain (a leg under a seat's underside) joins too
     a.node_output = "vote"  # superface ids: vote of the associated 2D ids (ours) | clusters: graph clusters
     a.vote_min_share = 0.2  # the voted id must cover this share of a superface's labelled pixels (ours)
     a.pixel_stride = 1  # association reads every k-th pixel (ours; 1 is fast enough at 640x480)

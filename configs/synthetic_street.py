@@ -14,7 +14,7 @@ from panrecon_jax.data.synthetic_street import STREET_CLASSES  # noqa: E402 (wit
 
 
 def outdoor(c) -> None:
-    """Field and association settings of street scales (also configs/kitti360.py)."""
+    """Field, association, training and mesh settings at street scale (also configs/kitti360.py)."""
     c.field.sampling.band_m = 0.3
     c.field.sdf_tau_m = 0.5
     # exp(-beta s) at beta = 5/m (the room's) is e^10 at 2 m inside: at street scale the

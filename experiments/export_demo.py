@@ -23,7 +23,8 @@ from panrecon_jax.data.classes import ClassRegistry  # noqa: E402
 from panrecon_jax.evaluation.instance import coverage  # noqa: E402
 from panrecon_jax.evaluation.panoptic import panoptic_quality  # noqa: E402
 from panrecon_jax.evaluation.semantic import semantic_metrics  # noqa: E402
-from panrecon_jax.export import figures, report, stage  # noqa: E402
+from panrecon_jax.data.camera import up_from_cameras  # noqa: E402
+from panrecon_jax.export import report, stage  # noqa: E402
 
 
 def main():
@@ -60,7 +61,7 @@ def main():
     test = np.arange(0, len(scene.c2w), 4)
     export_cfg = ml_collections.ConfigDict(dict(render_scale=1.0, path_frames=args.path_frames,
                                                 glb=True))
-    up = figures.up_from_cameras(scene.c2w)
+    up = up_from_cameras(scene.c2w)
     t0 = time.perf_counter()
     summary = stage.write_exports(
         args.workdir, scene.classes, export_cfg, mesh=labelled, render_fn=render_fn,

@@ -174,6 +174,10 @@ def run_association(r) -> None:
             "a frame)" if result.stats.get("per_frame_masks") is not None
             else f"{result.num_instances} 3D instances")
     r.log(f"  {what} ({result.method}) -> {r.path('association')}")
+    if result.stats.get("misoriented_stuff_joined"):
+        r.log(f"  {result.stats['misoriented_stuff_joined']} superfaces of up-facing stuff "
+              f"({', '.join(result.stats['up_facing_classes'])}) faced sideways or down and "
+              "joined the thing beside them")
 
 
 def _gt_boxes(r) -> np.ndarray | None:

@@ -183,6 +183,9 @@ def config_problems(config) -> list[str]:
     if not -1.0 <= cos <= 1.0:
         out.append(f"config.association.up_facing_min_cosine={cos!r}: expected a cosine in "
                    "[-1, 1] (0 = a superface facing sideways or down is not up-facing stuff)")
+    if not int(config.association.up_facing_rounds) >= 1:
+        out.append(f"config.association.up_facing_rounds={config.association.up_facing_rounds!r}"
+                   ": expected >= 1 (association.up_facing_stuff='' turns the step off)")
     if d.first_frame and d.source != "kitti360":
         out.append(f"config.data.first_frame={d.first_frame!r} selects a kitti360 segment; "
                    f"config.data.source={d.source!r} has no segments (set it to 0)")

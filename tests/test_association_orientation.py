@@ -32,14 +32,14 @@ def test_a_floor_node_facing_down_takes_its_neighbours_instance_and_class():
     up_cos = np.array([0.99, -0.6, 0.2, 0.1, -1.0])
     instance_class = np.array([0, 3, 3, 4])
     new_inst, new_cls, joined = orientation.join_misoriented_stuff(
-        inst, cls, instance_class, segment, edges, up_cos, FLOOR_ONLY, min_cosine=0.0)
+        inst, cls, instance_class, segment, edges, up_cos, FLOOR_ONLY, min_cosine=0.0, rounds=3)
     # node 1 faces down, node 3 faces sideways (0.1 < 0 is false: stays floor at cosine 0)
     np.testing.assert_array_equal(new_inst, [0, 3, 3, 0, 0])
     np.testing.assert_array_equal(new_cls, [sc.FLOOR, 4, 4, sc.FLOOR, sc.WALL])
     assert joined == 1
     # at a stricter cosine node 3 joins too; node 0 faces up, node 4 is wall: both stay
     new_inst, _, joined = orientation.join_misoriented_stuff(
-        inst, cls, instance_class, segment, edges, up_cos, FLOOR_ONLY, min_cosine=0.5)
+        inst, cls, instance_class, segment, edges, up_cos, FLOOR_ONLY, min_cosine=0.5, rounds=3)
     np.testing.assert_array_equal(new_inst, [0, 3, 3, 3, 0])
     assert joined == 2
 
@@ -60,7 +60,7 @@ def test_a_chain_of_misoriented_nodes_joins_over_rounds_and_an_isolated_one_stay
     # no thing anywhere: nothing moves
     none, _, joined = orientation.join_misoriented_stuff(
         np.zeros(5, np.int64), np.full(5, sc.FLOOR), np.array([0]), segment, edges, up_cos,
-        FLOOR_ONLY, min_cosine=0.0)
+        FLOOR_ONLY, min_cosine=0.0, rounds=3)
     assert joined == 0 and (none == 0).all()
 
 
@@ -72,12 +72,12 @@ def test_most_shared_edges_win_and_ties_take_the_lower_id():
     ic = np.array([0, 0, 0, 0, sc.TABLE, sc.CHAIR])
     out, _, _ = orientation.join_misoriented_stuff(inst, cls, ic, segment, edges,
                                                    np.array([-1.0, 0, 0]), FLOOR_ONLY,
-                                                   min_cosine=0.0)
+                                                   min_cosine=0.0, rounds=3)
     assert out[0] == 5
     tie = np.array([[0, 2], [0, 4]])
     out, _, _ = orientation.join_misoriented_stuff(inst, cls, ic, segment, tie,
                                                    np.array([-1.0, 0, 0]), FLOOR_ONLY,
-                                                   min_cosine=0.0)
+                                                   min_cosine=0.0, rounds=3)
     assert out[0] == 4
 
 
@@ -91,10 +91,12 @@ def test_up_facing_classes_and_node_cosines():
     np.testing.assert_allclose(cos, [1.0, -0.5, 0.0])
 
 
-def test_up_facing_min_cosine_is_validated():
+@pytest.mark.parametrize("key,value", [("up_facing_min_cosine", 1.5), ("up_facing_rounds", 0)])
+def test_up_facing_settings_are_validated(key, value):
     config = load_config(str(REPO / "configs" / "smoke.py"))
-    config.association.up_facing_min_cosine = 1.5
-    assert any("association.up_facing_min_cosine" in p for p in config_problems(config))
+    assert not any("up_facing" in p for p in config_problems(config))
+    config.association[key] = value
+    assert any(f"association.{key}" in p for p in config_problems(config))
 
 
 def test_a_boxs_lower_sides_labelled_floor_join_the_box_and_the_frames_stay():

@@ -77,6 +77,29 @@ def test_faces_culled_before_the_raster_are_those_that_cover_no_pixel_centre():
     assert (got > 0).all()  # the big face covers every pixel centre
 
 
+def test_the_culled_raster_equals_the_raster_of_every_face_bit_for_bit(monkeypatch):
+    # vertices on exact pixel centres and edges (u = -1, 0, W - 1, W; v likewise), some
+    # behind the camera or inside the near plane: culling may only drop faces that cover no
+    # pixel centre, so the depth must not change by a single bit
+    rng = np.random.default_rng(3)
+    n = 400
+    z = rng.choice([-1.0, 0.01, 0.5, 1.0, 2.0, 3.5, 8.0], n)
+    u = rng.choice([-1.0, 0.0, 0.5, 3.0, W - 1.0, W - 0.5, W, W + 3.0], n)
+    vv = rng.choice([-1.0, 0.0, 0.5, 2.0, H - 1.0, H - 0.5, H, H + 2.0], n)
+    pts = np.column_stack([(u - K[0, 2]) / K[0, 0] * np.abs(z), (vv - K[1, 2]) / K[1, 1]
+                           * np.abs(z), z])
+    faces = rng.integers(0, n, (300, 3))
+    culled = visibility.mesh_depth(pts, faces, K, C2W, (H, W))
+
+    def near_plane_only(f, u, v, z, shape, near_m):
+        return f[(z[f] > near_m).all(1)].astype(np.int64)
+
+    monkeypatch.setattr(visibility, "_faces_in_view", near_plane_only)
+    every_face = visibility.mesh_depth(pts, faces, K, C2W, (H, W))
+    np.testing.assert_array_equal(culled, every_face)
+    assert (culled > 0).sum() > 20
+
+
 def test_a_face_behind_another_is_occluded_and_sky_stays_zero():
     # a small near triangle in front of a large far one; the image corners see neither
     far = np.array([[-3.0, -2.0, 5.0], [3.0, -2.0, 5.0], [0.0, 2.0, 5.0]])

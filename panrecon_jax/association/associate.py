@@ -212,13 +212,20 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     node_class = np.where(node_new > 0, cls[node_new],
                           matching.stuff_class(obs.node_semantic, thing))
     up_facing = orientation.up_facing_classes(classes.names, config_assoc.up_facing_stuff)
+    stats["up_facing_classes"] = [n for n, on in zip(classes.names, up_facing[1:]) if on]
+    stats["misoriented_stuff_joined"] = 0
     if up_facing.any():
-        up_cos = orientation.node_up_cosine(segment, normals, up_from_cameras(c2w),
-                                            obs.num_nodes)
+        try:
+            up = up_from_cameras(c2w)
+        except ValueError as e:
+            raise ValueError(f"config.association.up_facing_stuff needs the world's up from the "
+                             f"cameras ({e}); set it to '' to skip the step") from None
+        up_cos = orientation.node_up_cosine(segment, normals, up, obs.num_nodes)
         node_new, node_class, stats["misoriented_stuff_joined"] = \
             orientation.join_misoriented_stuff(
                 node_new, node_class, cls, segment, edges, up_cos, up_facing,
-                min_cosine=float(config_assoc.up_facing_min_cosine))
+                min_cosine=float(config_assoc.up_facing_min_cosine),
+                rounds=int(config_assoc.up_facing_rounds))
     stats["time_graph_match_s"] = time.perf_counter() - t1
     stats.update(superfaces=int(obs.num_nodes), masks=int(obs.mask_frame.size),
                  edges_voted=int(votes.edge_a.size),

@@ -16,7 +16,7 @@ import numpy as np
 def up_facing_classes(class_names, names: str) -> np.ndarray:
     """bool [C + 1] (void first): the classes named in `names` (comma-separated, the
     config's `association.up_facing_stuff`); names not in the class list are ignored, so one
-    default serves every class list."""
+    default serves every class list (the association's stats list the classes it used)."""
     wanted = {n.strip() for n in str(names).split(",") if n.strip()}
     return np.array([False] + [n in wanted for n in class_names], bool)
 
@@ -35,11 +35,12 @@ def node_up_cosine(segment: np.ndarray, normals: np.ndarray, up: np.ndarray,
 def join_misoriented_stuff(node_instance: np.ndarray, node_class: np.ndarray,
                            instance_class: np.ndarray, segment: np.ndarray,
                            edges: np.ndarray, up_cosine: np.ndarray, up_facing: np.ndarray,
-                           *, min_cosine: float, rounds: int = 3):
+                           *, min_cosine: float, rounds: int):
     """(node_instance int64 [S], node_class int64 [S], joined int): the inputs with every
     node of instance 0 whose class is up-facing (`up_facing` bool [C + 1]) and whose
     `up_cosine` [S] is below `min_cosine` given the thing instance it shares the most mesh
-    edges with (ties: the lower id), and that instance's class (`instance_class` [N + 1]).
+    edges with (ties: the lower id), and that instance's class (`instance_class` [N + 1]),
+    in up to `rounds` rounds (a node joins once a neighbour has an instance).
 
     segment int [V] node of each vertex; edges int [E, 2] mesh edges (vertex ids)."""
     inst = np.asarray(node_instance, np.int64).copy()

@@ -91,24 +91,26 @@ def _faces_in_view(faces: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarra
                    shape: tuple[int, int], near_m: float) -> np.ndarray:
     """int64 [F', 3]: the faces whose image bounding box holds a pixel centre of the (H, W)
     image, every vertex beyond near_m. Decided from small integers per vertex (the clipped
-    ceil and floor of u and v), so the per-face work is gathers of int16: most of a street's
-    1.5M faces lie behind or beside each camera or are far and smaller than a pixel.
+    ceil and floor of u and v), so the per-face work is gathers of int16 (int32 past 32k
+    pixels): most of a street's 1.5M faces lie behind or beside each camera or are far and
+    smaller than a pixel.
     u, v float [V] image coordinates; z float [V] m; faces int [F, 3]."""
     h, w = shape
-    near = z <= near_m
-    lo_u = np.clip(np.ceil(u), 0, w).astype(np.int16)
-    hi_u = np.clip(np.floor(u), -1, w - 1).astype(np.int16)
-    lo_v = np.clip(np.ceil(v), 0, h).astype(np.int16)
-    hi_v = np.clip(np.floor(v), -1, h - 1).astype(np.int16)
+    near = ~(z > near_m)  # as the raster's test, NaN included
+    small = np.int16 if max(h, w) < 2 ** 15 - 1 else np.int32
+    lo_u = np.clip(np.ceil(u), 0, w).astype(small)
+    hi_u = np.clip(np.floor(u), -1, w - 1).astype(small)
+    lo_v = np.clip(np.ceil(v), 0, h).astype(small)
+    hi_v = np.clip(np.floor(v), -1, h - 1).astype(small)
     corners = [np.ascontiguousarray(faces[:, k]) for k in range(3)]
-    behind = near[corners[0]] | near[corners[1]] | near[corners[2]]
+    too_near = near[corners[0]] | near[corners[1]] | near[corners[2]]
 
     def spans(lo, hi):
         first = np.minimum(np.minimum(lo[corners[0]], lo[corners[1]]), lo[corners[2]])
         last = np.maximum(np.maximum(hi[corners[0]], hi[corners[1]]), hi[corners[2]])
         return last >= first
 
-    return faces[spans(lo_u, hi_u) & spans(lo_v, hi_v) & ~behind].astype(np.int64)
+    return faces[spans(lo_u, hi_u) & spans(lo_v, hi_v) & ~too_near].astype(np.int64)
 
 
 def mesh_depth(vertices, faces: np.ndarray, K: np.ndarray, c2w: np.ndarray,
