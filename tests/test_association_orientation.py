@@ -82,10 +82,9 @@ def test_most_shared_edges_win_and_ties_take_the_lower_id():
 
 
 def test_up_facing_classes_and_node_cosines():
-    names = ["wall", "floor", "chair"]
-    np.testing.assert_array_equal(orientation.up_facing_classes(names, "floor, road"),
-                                  [False, False, True, False])
-    assert not orientation.up_facing_classes(names, "").any()
+    np.testing.assert_array_equal(orientation.up_facing_classes(sc.CLASSES, "floor, road"),
+                                  FLOOR_ONLY)  # road is not one of the scene's classes
+    assert not orientation.up_facing_classes(sc.CLASSES, "").any()
     normals = np.array([[0, 0, 1.0], [0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0]])
     cos = orientation.node_up_cosine(np.array([0, 0, 1, 1]), normals, np.array([0, 0, 1.0]), 3)
     np.testing.assert_allclose(cos, [1.0, -0.5, 0.0])

@@ -6,14 +6,15 @@ renders counted against every frame's masks (graph.observe) -> vote graph and cl
 class vote and label rewrite (matching) -> superfaces of an up-facing stuff class (a floor)
 that face sideways or down join their thing neighbour (orientation). 3D instances no mask
 matches are dropped, and ids are renumbered 1..N by decreasing vertex count (before the
-orientation step, which leaves the frames' ids alone). The per-vertex output (`node_output`): "vote"
-(default, ours) gives every superface the associated 2D id most of its pixels carry over all
-frames (the graph decides the ids, the masks the extent: thin parts that the clusters cut
-off, e.g. chair legs, come back), "clusters" the graph clusters themselves. The tracking
-baseline (association/tracking.py) ends with the same kind of vote, per vertex, so the two
-differ only in how they associate; so does the gt_boxes REFERENCE (association/gt_boxes.py,
-reads ground truth). linear_assignment and contrastive (association/linear_assignment.py)
-do no 3D association: they pass perception's per-frame labels to stage 2. All return the
+orientation step, which leaves the frames' ids alone). The per-vertex output
+(`node_output`): "vote" (default, ours) gives every superface the associated 2D id most of
+its pixels carry over all frames (the graph decides the ids, the masks the extent: thin
+parts that the clusters cut off, e.g. chair legs, come back), "clusters" the graph clusters
+themselves. The tracking baseline (association/tracking.py) ends with the same kind of
+vote, per vertex, so the two differ only in how they associate; so does the gt_boxes
+REFERENCE (association/gt_boxes.py, reads ground truth). linear_assignment and contrastive
+(association/linear_assignment.py) do no 3D association: they pass perception's per-frame
+labels to stage 2. All return the
 same `AssociationResult`.
 """
 
@@ -211,7 +212,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
         obs.mask_score, seg_size.astype(np.float64), labels, thing, class_vote, vote_share)
     node_class = np.where(node_new > 0, cls[node_new],
                           matching.stuff_class(obs.node_semantic, thing))
-    up_facing = orientation.up_facing_classes(classes.names, config_assoc.up_facing_stuff)
+    up_facing = orientation.up_facing_classes(classes, config_assoc.up_facing_stuff)
     stats["up_facing_classes"] = [n for n, on in zip(classes.names, up_facing[1:]) if on]
     stats["misoriented_stuff_joined"] = 0
     if up_facing.any():

@@ -13,12 +13,15 @@ from __future__ import annotations
 import numpy as np
 
 
-def up_facing_classes(class_names, names: str) -> np.ndarray:
-    """bool [C + 1] (void first): the classes named in `names` (comma-separated, the
-    config's `association.up_facing_stuff`); names not in the class list are ignored, so one
-    default serves every class list (the association's stats list the classes it used)."""
-    wanted = {n.strip() for n in str(names).split(",") if n.strip()}
-    return np.array([False] + [n in wanted for n in class_names], bool)
+def up_facing_classes(classes, names: str) -> np.ndarray:
+    """bool [C + 1] (void first): the classes of the ClassRegistry `classes` named in `names`
+    (comma-separated, the config's `association.up_facing_stuff`); names not in the registry
+    are ignored, so one default serves every class list (the association's stats list the
+    classes it used)."""
+    mask = np.zeros(classes.num_classes + 1, bool)
+    mask[[classes.id_of(n.strip()) for n in str(names).split(",") if n.strip()]] = True
+    mask[0] = False  # id_of gives 0 for a name not in the registry
+    return mask
 
 
 def node_up_cosine(segment: np.ndarray, normals: np.ndarray, up: np.ndarray,
