@@ -257,6 +257,9 @@ def get_config() -> ml_collections.ConfigDict:
     a.up_facing_rounds = 3  # rounds of joining, so a chain (a leg under a seat's underside) joins too
     a.node_output = "vote"  # superface ids: vote of the associated 2D ids (ours) | clusters: graph clusters
     a.vote_min_share = 0.2  # the voted id must cover this share of a superface's labelled pixels (ours)
+    # ... and at least as many of its pixels as the stuff classes together (ours: a wall superface a
+    # lamp's mask grazes in some views stays wall; room seeds 0-2, docs/method.md)
+    a.vote_stuff_competes = True
     a.pixel_stride = 1  # association reads every k-th pixel (ours; 1 is fast enough at 640x480)
     a.render_fallback_min_holes = 0.01  # render stage-1 depth where the sensor has holes, if more than this share (ours)
     # hole tracing skips sky: a grid of this many cells per edge of the tracing cube (a multiple of

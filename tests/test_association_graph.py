@@ -256,6 +256,60 @@ def test_node_vote_takes_the_majority_id_and_leaves_weak_nodes_out():
     np.testing.assert_array_equal(out, [1, 0, 0])  # node 0: 8 px of id 1 vs 3 of id 2
 
 
+def test_node_vote_gives_a_node_to_stuff_where_stuff_pixels_outnumber_its_id():
+    a = lambda *x: np.asarray(x, np.int64)  # noqa: E731
+    # node 0: 8 px of id 1 and 10 stuff px (class 1); node 1: 4 px of id 1, 4 stuff px
+    obs = graph.Observations(
+        num_nodes=2, num_frames=2, mask_frame=a(0, 1), mask_local=a(1, 1),
+        mask_class=a(3, 3), mask_score=np.ones(2), hit_mask=a(0, 1, 0),
+        hit_node=a(0, 0, 1), hit_count=a(5, 3, 4), vis_frame=a(0, 1, 0),
+        vis_node=a(0, 0, 1), vis_area=a(12, 6, 8), vis_labelled=a(12, 6, 8),
+        node_semantic=a(0, 10, 0, 8, 0, 4, 0, 4).reshape(2, 4))
+    stuff = np.array([False, True, False, False])  # void, stuff, stuff-free, thing
+    mask_instance = a(1, 1)
+    np.testing.assert_array_equal(matching.vote_nodes(obs, mask_instance, min_share=0.2), [1, 1])
+    np.testing.assert_array_equal(  # a tie keeps the id
+        matching.vote_nodes(obs, mask_instance, min_share=0.2, stuff=stuff), [0, 1])
+    with pytest.raises(ValueError, match="stuff must be bool"):
+        matching.vote_nodes(obs, mask_instance, min_share=0.2, stuff=stuff[:3])
+
+
+def test_a_mask_that_bleeds_onto_the_floor_in_some_views_leaves_the_floor_floor(cfg):
+    """In 4 of 12 views the box's mask spills over the floor within 15 cm of the box (the
+    detector's bleed): the floor there is stuff in most views, so it stays floor."""
+    parts = sc.box_parts(centers=[(0.0, 0.0, 0.2)], halves=[(0.25, 0.25, 0.2)],
+                         classes=[sc.BOX])
+    c2w = sc.orbit(12)
+    mesh, K, depth, sem, inst = sc.render(parts, c2w)
+    from panrecon_jax.data import camera
+
+    def ring(p):  # floor points within 15 cm of the box's footprint
+        out = np.maximum(np.abs(p[:, 0]), np.abs(p[:, 1]))
+        return (p[:, 2] < 0.01) & (out > 0.25) & (out < 0.4)
+
+    for f in range(0, len(c2w), 3):
+        uv = camera.pixel_grid(sc.H, sc.W).reshape(-1, 2)
+        d = depth[f].reshape(-1)
+        p = camera.camera_dirs(K[f], uv) * d[:, None] @ c2w[f][:3, :3].T + c2w[f][:3, 3]
+        bleed = (ring(p) & (d > 0)).reshape(sc.H, sc.W)
+        sem[f] = np.where(bleed, sc.BOX, sem[f])
+        inst[f] = np.where(bleed, 1, inst[f])
+    labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    off = cfg.copy_and_resolve_references()
+    off.vote_stuff_competes = False
+    res_off = associate(mesh, K, c2w, depth, labels, sc.CLASSES, off)
+    res_on = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    v = np.asarray(mesh.vertices)
+    seen = sc.seen_once(mesh, K, c2w, depth)
+    near = seen & ring(v)
+    top = seen & (mesh.vertex_attributes["instance"] == 1) & (v[:, 2] > 0.39)
+    box = np.bincount(res_on.vertex_instance[top]).argmax()
+    assert box > 0 and (res_on.vertex_instance[top] == box).mean() > 0.95
+    assert (res_off.vertex_instance[near] == box).mean() > 0.9  # the vote took the bleed
+    assert (res_on.vertex_instance[near] == 0).mean() > 0.95
+    assert (res_on.vertex_class[near] == sc.FLOOR).mean() > 0.95
+
+
 def _rugs_on_a_floor(c2w):
     """Two flat rugs side by side on the floor: one plane, so normals see one surface."""
     from panrecon_jax.data import camera

@@ -114,6 +114,10 @@ def test_a_boxs_lower_sides_labelled_floor_join_the_box_and_the_frames_stay():
         inst[f] = np.where(low, 0, inst[f])
     labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
     cfg = load_config(str(REPO / "configs" / "smoke.py")).association
+    # the plain node vote: with stuff competing, a whole side whose lower 25 cm (62 %) the
+    # masks call floor turns floor, and this mesh's box sides share no mesh edge (unwelded
+    # faces) through which it could rejoin the box; a reconstructed mesh is welded
+    cfg.vote_stuff_competes = False
     off = cfg.copy_and_resolve_references()
     off.up_facing_stuff = ""
     res_off = associate(mesh, K, c2w, depth, labels, sc.CLASSES, off)

@@ -205,8 +205,9 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     mask_inst = matching.match_masks(obs, node_inst, match_iou=float(config_assoc.match_iou))
     stats["clusters"] = int(node_inst.max(initial=0))
     if config_assoc.node_output == "vote":
-        node_inst = matching.vote_nodes(obs, mask_inst,
-                                        min_share=float(config_assoc.vote_min_share))
+        node_inst = matching.vote_nodes(
+            obs, mask_inst, min_share=float(config_assoc.vote_min_share),
+            stuff=~thing if bool(config_assoc.vote_stuff_competes) else None)
     node_new, cls, associated, ignore = _finish(
         node_inst, mask_inst, obs.mask_frame, obs.mask_local, obs.mask_class,
         obs.mask_score, seg_size.astype(np.float64), labels, thing, class_vote, vote_share)

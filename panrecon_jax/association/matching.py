@@ -77,11 +77,15 @@ def match_masks(obs: Observations, node_instance: np.ndarray, *, match_iou: floa
     return out
 
 
-def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float) -> np.ndarray:
+def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float,
+               stuff: np.ndarray | None = None) -> np.ndarray:
     """Instance int64 [S] of each node by the associated 2D ids its pixels carry (ours).
 
     A node takes the id covering most of its pixels over all frames, if that id covers at
-    least `min_share` of its labelled pixels (else 0: stuff/unlabelled).
+    least `min_share` of its labelled pixels (else 0: stuff/unlabelled). With `stuff` (bool
+    [C + 1], the stuff classes), the id must also cover at least as many of the node's pixels
+    as the stuff classes do together: a wall superface that a lamp's mask grazes in a fifth of
+    its views stays wall (docs/method.md, "Stuff competes in the node vote").
     """
     s = obs.num_nodes
     gid = mask_instance[obs.hit_mask]
@@ -94,8 +98,15 @@ def vote_nodes(obs: Observations, mask_instance: np.ndarray, *, min_share: float
     last = np.r_[node[srt][1:] != node[srt][:-1], True] if len(srt) else np.zeros(0, bool)
     out = np.zeros(s, np.int64)
     labelled = np.bincount(obs.vis_node, weights=obs.vis_labelled, minlength=s)
-    best_node = node[srt][last]
-    ok = count[srt][last] >= min_share * np.maximum(labelled[best_node], 1)
+    best_node, best_count = node[srt][last], count[srt][last]
+    ok = best_count >= min_share * np.maximum(labelled[best_node], 1)
+    if stuff is not None:
+        stuff = np.asarray(stuff, bool)
+        if stuff.shape != (obs.node_semantic.shape[1],):
+            raise ValueError(f"stuff must be bool [{obs.node_semantic.shape[1]}] (C + 1 "
+                             f"classes), got {stuff.shape}")
+        stuff_px = obs.node_semantic[:, stuff & (np.arange(stuff.size) > 0)].sum(axis=1)
+        ok &= best_count >= stuff_px[best_node]
     out[best_node[ok]] = ids[srt][last][ok]
     return out
 
