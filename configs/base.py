@@ -255,6 +255,11 @@ def get_config() -> ml_collections.ConfigDict:
     a.up_facing_stuff = "floor"
     a.up_facing_min_cosine = 0.0
     a.up_facing_rounds = 3  # rounds of joining, so a chain (a leg under a seat's underside) joins too
+    # an instance's parts that its own surface does not connect, each with at least this share of
+    # its vertices and not its largest, take ids of their own (3D labels only; 0 = off; ours:
+    # a wall patch the masks bleed onto, two chairs one mask covers; association/connectivity.py;
+    # 0.1 / 0.2 / 0.3 tried on room seeds 0-2, docs/method.md)
+    a.split_min_share = 0.1
     a.node_output = "vote"  # superface ids: vote of the associated 2D ids (ours) | clusters: graph clusters
     a.vote_min_share = 0.2  # the voted id must cover this share of a superface's labelled pixels (ours)
     # ... and at least as many of its pixels as the stuff classes together (ours: a wall superface a

@@ -178,6 +178,9 @@ def run_association(r) -> None:
         r.log(f"  {result.stats['misoriented_stuff_joined']} superfaces of up-facing stuff "
               f"({', '.join(result.stats['up_facing_classes'])}) faced sideways or down and "
               "joined the thing beside them")
+    if result.stats.get("parts_split_off"):
+        r.log(f"  {result.stats['parts_split_off']} parts of instances that their own surface "
+              "does not connect took ids of their own (3D labels only)")
 
 
 def _gt_boxes(r) -> np.ndarray | None:

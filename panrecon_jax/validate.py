@@ -183,6 +183,10 @@ def config_problems(config) -> list[str]:
     if not -1.0 <= cos <= 1.0:
         out.append(f"config.association.up_facing_min_cosine={cos!r}: expected a cosine in "
                    "[-1, 1] (0 = a superface facing sideways or down is not up-facing stuff)")
+    share = config.association.split_min_share
+    if not 0.0 <= share <= 1.0:
+        out.append(f"config.association.split_min_share={share!r}: expected a share of an "
+                   "instance's vertices in [0, 1] (0 = keep disconnected parts together)")
     if not int(config.association.up_facing_rounds) >= 1:
         out.append(f"config.association.up_facing_rounds={config.association.up_facing_rounds!r}"
                    ": expected >= 1 (association.up_facing_stuff='' turns the step off)")

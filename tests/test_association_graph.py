@@ -170,7 +170,15 @@ def test_masks_covering_both_in_some_frames_do_not_join_the_boxes(two_boxes, cfg
         assert (g["positive"][across] >= cfg.min_edge_votes).any()
         no_neg = cfg.copy_and_resolve_references()
         no_neg.negative_min_labelled = 2.0  # nobody is labelled enough to vote -1
+        no_neg.split_min_share = 0.0  # the graph alone
         assert associate(mesh, K, c2w, depth, labels, sc.CLASSES, no_neg).num_instances == 1
+        # the merged instance is two pieces of surface 10 cm apart: the split gives them back
+        no_neg.split_min_share = cfg.split_min_share
+        res_split = associate(mesh, K, c2w, depth, labels, sc.CLASSES, no_neg)
+        assert res_split.stats["parts_split_off"] == 1
+        _check_two_boxes(res_split, mesh, K, c2w, depth)
+        frame_ids = np.unique(np.concatenate([x.instance.ravel() for x in res_split.associated]))
+        np.testing.assert_array_equal(frame_ids, [0, 1])  # the frames keep the merged id
 
 
 def test_random_per_frame_ids_do_not_change_the_result(two_boxes, cfg):
@@ -295,6 +303,8 @@ def test_a_mask_that_bleeds_onto_the_floor_in_some_views_leaves_the_floor_floor(
         sem[f] = np.where(bleed, sc.BOX, sem[f])
         inst[f] = np.where(bleed, 1, inst[f])
     labels = sc.gt_labels(sem, inst, np.random.default_rng(0))
+    cfg = cfg.copy_and_resolve_references()
+    cfg.split_min_share = 0.0  # the vote alone (the ring would split off the box as a part)
     off = cfg.copy_and_resolve_references()
     off.vote_stuff_competes = False
     res_off = associate(mesh, K, c2w, depth, labels, sc.CLASSES, off)

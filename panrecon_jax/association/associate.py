@@ -4,9 +4,10 @@ Graph method (paper; docs/method.md): superfaces (association/superfaces.py) -> 
 renders counted against every frame's masks (graph.observe) -> vote graph and clusters
 (graph.vote, graph.cluster) -> Hungarian 2D/3D matching by IoU (matching.match_masks) ->
 class vote and label rewrite (matching) -> superfaces of an up-facing stuff class (a floor)
-that face sideways or down join their thing neighbour (orientation). 3D instances no mask
-matches are dropped, and ids are renumbered 1..N by decreasing vertex count (before the
-orientation step, which leaves the frames' ids alone). The per-vertex output
+that face sideways or down join their thing neighbour (orientation) -> an instance's large
+parts that its own surface does not connect take new ids (connectivity). 3D instances no
+mask matches are dropped, and ids are renumbered 1..N by decreasing vertex count (before the
+orientation and connectivity steps, which leave the frames' ids alone). The per-vertex output
 (`node_output`): "vote" (default, ours) gives every superface the associated 2D id most of
 its pixels carry over all frames (the graph decides the ids, the masks the extent: thin
 parts that the clusters cut off, e.g. chair legs, come back), "clusters" the graph clusters
@@ -26,8 +27,8 @@ from typing import Sequence
 
 import numpy as np
 
-from panrecon_jax.association import (graph, gt_boxes, linear_assignment, matching,
-                                      orientation, superfaces, tracking, visibility)
+from panrecon_jax.association import (connectivity, graph, gt_boxes, linear_assignment,
+                                      matching, orientation, superfaces, tracking, visibility)
 from panrecon_jax.data.camera import up_from_cameras
 from panrecon_jax.streaming import LazySequence
 from panrecon_jax.perception.labels import FrameLabels
@@ -228,6 +229,9 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
                 node_new, node_class, cls, segment, edges, up_cos, up_facing,
                 min_cosine=float(config_assoc.up_facing_min_cosine),
                 rounds=int(config_assoc.up_facing_rounds))
+    node_new, cls, stats["parts_split_off"] = connectivity.split_disconnected(
+        node_new, cls, segment, edges, vertices,
+        min_share=float(config_assoc.split_min_share))
     stats["time_graph_match_s"] = time.perf_counter() - t1
     stats.update(superfaces=int(obs.num_nodes), masks=int(obs.mask_frame.size),
                  edges_voted=int(votes.edge_a.size),
