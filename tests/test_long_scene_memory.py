@@ -105,6 +105,11 @@ def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
         assert set(tgt) == set(host_tgt) == {"rgb", "depth", "frame", "semantic", "instance",
                                              "feature"}
         for k in tgt:
+            if k == "feature":  # bilinear weights: the jitted path may fuse multiply-adds
+                # (a 2-vCPU Xeon differed in the last bit of 27 % of the values)
+                np.testing.assert_allclose(np.asarray(host_tgt[k]), np.asarray(tgt[k]),
+                                           rtol=1e-6, atol=1e-6, err_msg=k)
+                continue
             np.testing.assert_array_equal(np.asarray(host_tgt[k]), np.asarray(tgt[k]), k)
         for a, b in zip(host_rays, rays):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -116,6 +121,11 @@ def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
         host_rays, host_tgt = sample_batch_host(mapped, norm, key, 512, 128)
         assert (np.asarray(tgt["depth"])[-128:] > 0).all()
         for k in tgt:
+            if k == "feature":  # bilinear weights: the jitted path may fuse multiply-adds
+                # (a 2-vCPU Xeon differed in the last bit of 27 % of the values)
+                np.testing.assert_allclose(np.asarray(host_tgt[k]), np.asarray(tgt[k]),
+                                           rtol=1e-6, atol=1e-6, err_msg=k)
+                continue
             np.testing.assert_array_equal(np.asarray(host_tgt[k]), np.asarray(tgt[k]), k)
         for a, b in zip(host_rays, rays):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
