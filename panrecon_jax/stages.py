@@ -397,7 +397,12 @@ def _instance_class(r) -> np.ndarray | None:
 
     if str(r.config.association.method) in PER_FRAME_METHODS:
         return np.asarray(wd.load_npz(r.path("export", HEAD_INSTANCES))["instance_class"])
-    return np.asarray(np.load(r.path("association", "vertices.npz"))["instance_class"])
+    v = wd.load_npz(r.path("association", "vertices.npz"))
+    cls = np.asarray(v["instance_class"])
+    if "instance_parent" in v:  # split ids (3D labels only) are no slots of the field's head
+        parent = np.asarray(v["instance_parent"])
+        cls = cls[:int((parent == np.arange(parent.size)).sum())]
+    return cls
 
 
 def _depth_range(scene) -> tuple[float, float]:

@@ -102,6 +102,11 @@ def test_confidence_is_the_mean_matched_mask_score(tmp_path):
     conf = scannet.association_confidence(tmp_path, 6)
     np.testing.assert_allclose(conf, [1.0, 0.8, 1.0, 0.5, 1.0, 1.0], rtol=1e-6)
     assert scannet.association_confidence(tmp_path / "none", 3) is None
+    # ids 4 and 5 were split off ids 1 and 3 (3D labels only, in no frame): their parents'
+    save_npz(tmp_path / "association" / "vertices.npz",
+             instance_parent=np.array([0, 1, 2, 3, 1, 3]))
+    conf = scannet.association_confidence(tmp_path, 6)
+    np.testing.assert_allclose(conf, [1.0, 0.8, 1.0, 0.5, 0.8, 0.5], rtol=1e-6)
 
 
 def test_write_exports_writes_viewer_and_scannet_files(tmp_path):

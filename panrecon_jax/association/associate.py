@@ -56,6 +56,9 @@ class AssociationResult:
     node_instance: np.ndarray | None = None  # int32 [S]
     graph: dict[str, np.ndarray] | None = None  # edge_a, edge_b, positive, negative [E]
     stats: dict = dataclasses.field(default_factory=dict)
+    # int32 [N + 1]: the id each id was split from (association/connectivity.py; itself for
+    # the ids the frames carry, which come first); None = no split ids
+    instance_parent: np.ndarray | None = None
 
     @property
     def num_instances(self) -> int:
@@ -229,7 +232,7 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
                 node_new, node_class, cls, segment, edges, up_cos, up_facing,
                 min_cosine=float(config_assoc.up_facing_min_cosine),
                 rounds=int(config_assoc.up_facing_rounds))
-    node_new, cls, stats["parts_split_off"] = connectivity.split_disconnected(
+    node_new, cls, parent, stats["parts_split_off"] = connectivity.split_disconnected(
         node_new, cls, segment, edges, vertices,
         min_share=float(config_assoc.split_min_share))
     stats["time_graph_match_s"] = time.perf_counter() - t1
@@ -246,4 +249,5 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
         method, node_new[segment].astype(np.int32), node_class[segment].astype(np.int32),
         cls.astype(np.int32), associated, ignore, vertices, faces,
         segment=segment.astype(np.int32), superpoints=centres,
-        node_instance=node_new.astype(np.int32), graph=g, stats=stats)
+        node_instance=node_new.astype(np.int32), graph=g, stats=stats,
+        instance_parent=parent.astype(np.int32))

@@ -30,7 +30,8 @@ def _touching_vertices(vertices: np.ndarray) -> np.ndarray:
 def split_disconnected(node_instance: np.ndarray, instance_class: np.ndarray,
                        segment: np.ndarray, edges: np.ndarray, vertices: np.ndarray, *,
                        min_share: float):
-    """(node_instance int64 [S], instance_class int64 [N' + 1], parts split off int).
+    """(node_instance int64 [S], instance_class int64 [N' + 1], parent int64 [N' + 1], parts
+    split off int): parent[i] is the id a split id came from (i itself for the old ids).
 
     node_instance int [S] (0 = none) and instance_class int [N + 1] of the superfaces;
     segment int [V] superface of each vertex; edges int [E, 2] mesh edges (vertex ids);
@@ -40,8 +41,9 @@ def split_disconnected(node_instance: np.ndarray, instance_class: np.ndarray,
     """
     inst = np.asarray(node_instance, np.int64).copy()
     cls = np.asarray(instance_class, np.int64).copy()
+    parent = np.arange(cls.shape[0])
     if min_share <= 0 or not (inst > 0).any():
-        return inst, cls, 0
+        return inst, cls, parent, 0
     segment = np.asarray(segment, np.int64)
     s = inst.shape[0]
     links = np.concatenate([np.asarray(edges, np.int64).reshape(-1, 2),
@@ -61,10 +63,11 @@ def split_disconnected(node_instance: np.ndarray, instance_class: np.ndarray,
     first = np.r_[True, owner[parts][order][1:] != owner[parts][order][:-1]]
     new_of_part = np.zeros(s, np.int64)
     split = parts[order][~first]
-    split = split[part_size[split] >= min_share * inst_size[owner[split]]]
+    split = split[(part_size[split] > 0)
+                  & (part_size[split] >= min_share * inst_size[owner[split]])]
     split = np.sort(split)
     new_of_part[split] = np.arange(cls.shape[0], cls.shape[0] + split.size)
     moved = (inst > 0) & (new_of_part[part] > 0)
     inst[moved] = new_of_part[part[moved]]
     cls = np.concatenate([cls, cls[owner[split]]])
-    return inst, cls, int(split.size)
+    return inst, cls, np.concatenate([parent, owner[split]]), int(split.size)

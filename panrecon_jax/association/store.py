@@ -1,7 +1,8 @@
 """The association stage's files in the run's workdir (docs/workdir.md), written atomically.
 
 workdir/association/
-  vertices.npz      vertex_instance, vertex_class [V], instance_class [N + 1], vertices, faces
+  vertices.npz      vertex_instance, vertex_class [V], instance_class [N + 1], vertices, faces,
+                    instance_parent [N + 1] (graph method: the id a split id came from)
   superpoints.npz   segment [V], superpoints [S, 3] m, node_instance [S]   (graph method)
   graph.npz         edge_a, edge_b, positive, negative [E]: the summed votes (graph method)
   scores.npz        instance_score float32 [frames, N + 1] of each frame's matched masks
@@ -54,9 +55,10 @@ def save_association(result: AssociationResult, workdir: str | os.PathLike) -> P
     out = stage_dir(workdir)
     out.mkdir(parents=True, exist_ok=True)
     (out / DONE).unlink(missing_ok=True)
+    parent = {} if result.instance_parent is None else {"instance_parent": result.instance_parent}
     wd.save_npz(out / "vertices.npz", vertex_instance=result.vertex_instance,
                 vertex_class=result.vertex_class, instance_class=result.instance_class,
-                vertices=result.vertices, faces=result.faces)
+                vertices=result.vertices, faces=result.faces, **parent)
     if result.segment is not None:
         wd.save_npz(out / "superpoints.npz", segment=result.segment,
                     superpoints=result.superpoints, node_instance=result.node_instance)
@@ -112,4 +114,4 @@ def load_association(workdir: str | os.PathLike) -> AssociationResult:
         faces=v["faces"], segment=None if sp is None else sp["segment"],
         superpoints=None if sp is None else sp["superpoints"],
         node_instance=None if sp is None else sp["node_instance"], graph=g,
-        stats=meta.get("stats", {}))
+        stats=meta.get("stats", {}), instance_parent=v.get("instance_parent"))

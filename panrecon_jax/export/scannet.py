@@ -55,7 +55,8 @@ def association_confidence(workdir: str | os.PathLike, num_ids: int) -> np.ndarr
     """float [num_ids]: per global instance id, the mean score of its matched 2D masks.
 
     Reads <workdir>/association/scores.npz (instance_score [frames, N + 1], 0 = not matched in
-    that frame); ids never matched or beyond N get 1.0; None when the file does not exist.
+    that frame); ids never matched or beyond N get 1.0, ids split off an instance (the
+    association's instance_parent) their parent's; None when the file does not exist.
     """
     path = Path(workdir) / "association" / "scores.npz"
     if not path.is_file():
@@ -72,6 +73,13 @@ def association_confidence(workdir: str | os.PathLike, num_ids: int) -> np.ndarr
     seen = matched.any(0)
     mean = np.where(matched, scores[:, :n], 0).sum(0) / np.maximum(matched.sum(0), 1)
     conf[:n] = np.where(seen, mean, 1.0)
+    vertices = path.parent / "vertices.npz"
+    if vertices.is_file():  # a split id (association/connectivity.py) has its parent's
+        with np.load(vertices) as z:
+            parent = np.asarray(z["instance_parent"]) if "instance_parent" in z else None
+        if parent is not None:
+            m = min(num_ids, parent.size)
+            conf[:m] = conf[np.minimum(parent[:m], num_ids - 1)]
     return conf
 
 
