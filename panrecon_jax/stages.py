@@ -101,8 +101,9 @@ def _trace_guide(r, vertices: np.ndarray, faces: np.ndarray):
     voxels = float(r.config.export.trace_start_voxels)
     if voxels <= 0:
         return None
+    voxel = _mesh_voxel_m(r)
     return TraceGuide(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
-                      voxels * _mesh_voxel_m(r))
+                      margin_m=voxels * voxel, step_m=0.5 * voxel)
 
 
 @functools.lru_cache(maxsize=4)

@@ -203,10 +203,48 @@ def test_a_mesh_guided_trace_finds_the_same_surface_from_just_in_front_of_it():
     plain = render(None)
     floor = plain["depth"] > 0
     assert floor[-2:].all() and not floor[: h // 2].any()
-    guided = render(TraceGuide(*quad(0.0), margin_m=0.1))
+    guided = render(TraceGuide(*quad(0.0), margin_m=0.1, step_m=0.05))
     np.testing.assert_array_equal(guided["depth"] > 0, floor)
     np.testing.assert_allclose(guided["depth"], plain["depth"], atol=2e-3)
-    start = TraceGuide(*quad(0.0), margin_m=0.1).start_m(K, c2w, h, w, 0.05).reshape(h, w)
+    start = TraceGuide(*quad(0.0), margin_m=0.1, step_m=0.05).start_m(K, c2w, h, w, 0.05).reshape(h, w)
     assert np.all(start[floor] > 0.05) and np.all(start[floor] < plain["depth"][floor])
-    past = render(TraceGuide(*quad(-1.0), margin_m=0.1))  # starts below the floor
+    past = render(TraceGuide(*quad(-1.0), margin_m=0.1, step_m=0.05))  # starts below the floor
     assert np.abs(past["depth"] - plain["depth"])[floor].max() > 0.1
+
+
+def test_a_guided_march_does_not_step_over_a_thing_thinner_than_its_step():
+    """A 10 cm sphere 0.85 m ahead, seen by a march of 8 steps (each >= 23 cm, as a street's
+    100 m rays at 96 steps take >= 1 m): from the guide's start 6 cm in front of it the
+    first step lands behind it unless the guide's fine step (half a mesh voxel) holds."""
+    import dataclasses
+
+    import trimesh
+
+    from panrecon_jax.config import load_config
+    from panrecon_jax.data.scene import SceneNorm
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import TraceGuide, surface_render_fn
+    from tests.conftest import REPO
+
+    cfg = load_config(str(REPO / "configs" / "smoke.py"))
+    spec = dataclasses.replace(model.FieldSpec.from_config(cfg.field), sdf_hidden=128,
+                               background="none", sphere_init_radius=0.05)
+    norm = SceneNorm(np.zeros(3), 1.0, -np.ones(3), np.ones(3))
+    params = model.init_field(jax.random.PRNGKey(0), spec)
+    h = w = 5
+    K = np.array([[400.0, 0, 2], [0, 400.0, 2], [0, 0, 1]])  # rays within 5 mm of the axis
+    c2w = np.eye(4)
+    c2w[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # along +x
+    c2w[0, 3] = -0.9
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+
+    def depth(n_steps, guide=None):
+        return surface_render_fn(params, norm, spec, np.zeros(1, bool), n_steps=n_steps,
+                                 chunk=32, guide=guide)(K, c2w, h, w)["depth"]
+
+    truth = depth(256)  # unguided, 7 mm steps
+    assert np.all(np.abs(truth - 0.85) < 0.01)
+    coarse = TraceGuide(ball.vertices, ball.faces, margin_m=0.06, step_m=np.inf)
+    assert np.all(np.abs(depth(8, coarse) - 0.85) > 0.05)  # stepped over: no sphere there
+    fine = TraceGuide(ball.vertices, ball.faces, margin_m=0.06, step_m=0.01)
+    np.testing.assert_allclose(depth(8, fine), truth, atol=1e-3)

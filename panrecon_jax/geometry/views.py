@@ -172,7 +172,8 @@ def _in_chunks(fn, idx: np.ndarray, chunk: int, *rows):
 def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndarray,
                near: float, far: np.ndarray, *, n_steps: int = 96, round_steps: int = 12,
                chunk: int = 8192, tol: float = 1e-5, stop: np.ndarray | None = None,
-               start: np.ndarray | None = None) -> SurfaceHits:
+               start: np.ndarray | None = None, fine_step: float | None = None,
+               fine_span: float = 0.0) -> SurfaceHits:
     """First surface of the field along rays (normalised origins, dirs float [R, 3], far [R]).
 
     The same march as geometry.surface.trace_surface with n_steps, but run in rounds of
@@ -181,7 +182,10 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     the march ends there (no surface beyond, e.g. near_surface_end), its steps still those
     of [near, far], so it finds what the full march finds before stop. start float [R] >=
     near: the march begins there (no surface before it, e.g. a mesh raster's depth less a
-    margin), its smallest step still that of [near, far]. Host arrays.
+    margin), its smallest step that of [near, far], except that with fine_step a ray that
+    starts past near takes steps down to min(that step, fine_step) while it is within
+    fine_span of its start: a guide says a surface is there, and a step longer than a thing
+    jumps over it (a street's 100 m ray steps >= 1 m; a pole is 15 cm). t units; host arrays.
     """
     init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
     origins = np.asarray(origins, np.float32)
@@ -189,8 +193,13 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     far = np.asarray(far, np.float32)
     near_a = np.full(len(origins), near, np.float32)
     min_step = np.asarray(default_min_step(near_a, far, n_steps), np.float32)
+    fine_until = None
     if start is not None:
+        guided = np.asarray(start, np.float32) > near_a
         near_a = np.clip(np.asarray(start, np.float32), near_a, far)
+        if fine_step is not None:
+            fine_until = np.where(guided, near_a + np.float32(fine_span), -np.inf)
+            fine_min_step = np.minimum(min_step, np.float32(fine_step))
     miss_t = far
     if stop is not None:
         far = np.minimum(np.asarray(stop, np.float32), far)  # the march's end from here on
@@ -204,8 +213,10 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
         active = np.flatnonzero(~state.done(far))
         if not len(active):
             break
+        steps = min_step if fine_until is None else np.where(
+            state.t < fine_until, fine_min_step, min_step).astype(np.float32)
         sub = _in_chunks(lambda o, d, st, f, m: step(params, o, d, st, f, m), active, chunk,
-                         origins, dirs, state, far, min_step)
+                         origins, dirs, state, far, steps)
         state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
     t = miss_t.copy()
     found = np.flatnonzero(state.found)
@@ -360,13 +371,15 @@ def _sky_free_stop(params: dict, spec: FieldSpec, empty: EmptySpace, origin: np.
 def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: np.ndarray,
                  uv: np.ndarray, *, near_m: float = 0.05, n_steps: int = 96,
                  chunk: int = 8192, empty: EmptySpace | None = None,
-                 start_m: np.ndarray | None = None) -> tuple[SurfaceHits, np.ndarray]:
+                 start_m: np.ndarray | None = None,
+                 fine_m: tuple[float, float] | None = None) -> tuple[SurfaceHits, np.ndarray]:
     """Sphere-traced hits of pixels uv float [P, 2] of one camera, and their world rays [P, 3].
 
     hits.t is the z-depth in metres of each hit (rays are K^-1 [u, v, 1], so t is z); rays
     that leave the scene box first miss. With `empty`, rays that pass no cell near the
     surface miss at far without being traced (sky costs table look-ups only). start_m float
-    [P]: z-depth m where each pixel's march begins (<= near_m: at near_m).
+    [P]: z-depth m where each pixel's march begins (<= near_m: at near_m); fine_m (step,
+    span) m: trace_rays' fine_step and fine_span for the pixels with a start.
     """
     spec = FieldSpec.from_config(field_cfg)
     d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
@@ -383,7 +396,8 @@ def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: n
                      n_steps=n_steps, round_steps=12 if start_m is None else 3,
                      chunk=chunk, tol=1e-4,  # 1e-4 x scale: < 1 mm indoors
                      stop=None if stop is None else stop[traced],
-                     start=None if start_m is None else np.asarray(start_m)[traced])
+                     start=None if start_m is None else np.asarray(start_m)[traced],
+                     **({} if fine_m is None else dict(fine_step=fine_m[0], fine_span=fine_m[1])))
     t, hit = far.astype(np.float32), np.zeros(len(uv), bool)
     points = (origins + far[:, None] * dirs).astype(np.float32)
     t[traced], hit[traced], points[traced] = sub.t, sub.hit, sub.points
@@ -411,11 +425,19 @@ def fill_depth_holes(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2
 @dataclasses.dataclass(frozen=True)
 class TraceGuide:
     """The field's own mesh (world m), whose raster says where each pixel's march can begin:
-    margin_m in front of the nearest face (export.trace_start_voxels)."""
+    margin_m in front of the nearest face (export.trace_start_voxels), marching from there
+    in steps of at most step_m (half a mesh voxel: nothing the mesh holds is stepped over)
+    until 2 margin_m past the start."""
 
     vertices: np.ndarray  # float [V, 3] world m
     faces: np.ndarray  # int [F, 3]
     margin_m: float
+    step_m: float
+
+    @property
+    def fine_m(self) -> tuple[float, float]:
+        """(step, span) m of the march near the start (trace_pixels' fine_m)."""
+        return self.step_m, 2.0 * self.margin_m
 
     def start_m(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
                 near_m: float) -> np.ndarray:
@@ -446,7 +468,8 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         n = len(uv)
         start = None if guide is None else guide.start_m(K, c2w, height, width, near_m)
         hits, d_world = trace_pixels(params, norm, spec, K, c2w, uv, near_m=near_m,
-                                     n_steps=n_steps, chunk=chunk, start_m=start)
+                                     n_steps=n_steps, chunk=chunk, start_m=start,
+                                     fine_m=None if guide is None else guide.fine_m)
         t, hit, p = hits.t, hits.hit, hits.points
         world = norm.to_world(p[hit])
         q = query_points(params, world, norm, spec, view_dirs=d_world[hit], labels=labels)
