@@ -102,8 +102,9 @@ def _trace_guide(r, vertices: np.ndarray, faces: np.ndarray):
     if voxels <= 0:
         return None
     voxel = _mesh_voxel_m(r)
+    step = float(r.config.export.trace_step_voxels) * voxel
     return TraceGuide(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
-                      margin_m=voxels * voxel, step_m=0.5 * voxel)
+                      margin_m=voxels * voxel, step_m=step if step > 0 else np.inf)
 
 
 @functools.lru_cache(maxsize=4)

@@ -152,6 +152,9 @@ def config_problems(config) -> list[str]:
     if float(config.export.trace_start_voxels) < 0:
         out.append(f"config.export.trace_start_voxels={config.export.trace_start_voxels!r}: "
                    "expected >= 0 mesh voxels (0 = trace from the camera)")
+    if float(config.export.trace_step_voxels) < 0:
+        out.append(f"config.export.trace_step_voxels={config.export.trace_step_voxels!r}: "
+                   "expected >= 0 mesh voxels (0 = the march's own step)")
     if int(config.pipeline.profile_steps) < 1:
         out.append(f"config.pipeline.profile_steps must be >= 1 (training steps traced with "
                    f"pipeline.profile_dir), got {config.pipeline.profile_steps}")
