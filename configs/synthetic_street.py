@@ -41,6 +41,11 @@ def outdoor(c) -> None:
     # 0.75), association mesh mCov 20.1 / 30.3 / 36.7, mesh mIoU 21.4 / 31.8 / 37.5 (share
     # 0.5), association 15 / 27 / 70 s
     c.geometry.mesh_resolution = 1024
+    # a car's masks bleed onto the road and the buildings around it in many views, so with
+    # stuff competing in the node vote (the room's default) a car's superfaces went to the
+    # road: street seeds 0 / 2, same stage-1 and perception outputs, mesh mCov 31.2 / 27.2
+    # with it, 39.5 / 36.7 without; 2D metrics within 0.3 (docs/method.md)
+    c.association.vote_stuff_competes = False
 
 
 def get_config():
