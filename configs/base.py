@@ -308,7 +308,7 @@ def get_config() -> ml_collections.ConfigDict:
     # room seeds 0-2: PQ^s 61.9 -> 66.7 at 0.001, mIoU and mCov unchanged; 0.0005-0.002 alike)
     x.min_segment_share = 0.001
     x.trace_start_voxels = 3.0  # renders: each ray's sphere trace begins 3 mesh voxels in front of the field's own mesh (its raster depth), not at the camera; 0 = at the camera (ours: room s0-2 PQ^s 66.6 vs 66.8, trace -47%)
-    x.trace_step_voxels = 0.5  # renders: from that start the march steps at most this many mesh voxels until 2 margins past it, so it does not jump over a thing the mesh holds (a street pole: docs/method.md); 0 = the [near, far] step throughout (ours)
+    x.trace_step_voxels = 0.5  # renders: from that start the march's smallest step is at most this many mesh voxels (z-depth) until 2 margins past it, so it does not jump over a thing the mesh holds (a street pole: docs/method.md); 0 = the [near, far] step throughout (ours)
     x.viewer = True  # export/viewer.html: self-contained three.js page (export/viewer.py)
     x.viewer_max_faces = 150_000  # the page's mesh is decimated above this (about 4 MB of HTML)
     x.scannet = True  # export/scannet/: ScanNet benchmark label files (export/scannet.py)

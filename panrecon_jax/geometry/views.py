@@ -426,8 +426,8 @@ def fill_depth_holes(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2
 class TraceGuide:
     """The field's own mesh (world m), whose raster says where each pixel's march can begin:
     margin_m in front of the nearest face (export.trace_start_voxels), marching from there
-    in steps of at most step_m (half a mesh voxel: nothing the mesh holds is stepped over)
-    until 2 margin_m past the start."""
+    with a smallest step of at most step_m (half a mesh voxel, in z-depth: a step lands
+    inside a thing the mesh holds) until 2 margin_m past the start."""
 
     vertices: np.ndarray  # float [V, 3] world m
     faces: np.ndarray  # int [F, 3]
