@@ -206,7 +206,8 @@ def test_a_mesh_guided_trace_finds_the_same_surface_from_just_in_front_of_it():
     guided = render(TraceGuide(*quad(0.0), margin_m=0.1, step_m=0.05))
     np.testing.assert_array_equal(guided["depth"] > 0, floor)
     np.testing.assert_allclose(guided["depth"], plain["depth"], atol=2e-3)
-    start = TraceGuide(*quad(0.0), margin_m=0.1, step_m=0.05).start_m(K, c2w, h, w, 0.05).reshape(h, w)
+    start = TraceGuide(*quad(0.0), margin_m=0.1, step_m=0.05).start_m(K, c2w, h, w, 0.05)
+    start = start.reshape(h, w)
     assert np.all(start[floor] > 0.05) and np.all(start[floor] < plain["depth"][floor])
     past = render(TraceGuide(*quad(-1.0), margin_m=0.1, step_m=0.05))  # starts below the floor
     assert np.abs(past["depth"] - plain["depth"])[floor].max() > 0.1

@@ -172,8 +172,8 @@ def _in_chunks(fn, idx: np.ndarray, chunk: int, *rows):
 def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndarray,
                near: float, far: np.ndarray, *, n_steps: int = 96, round_steps: int = 12,
                chunk: int = 8192, tol: float = 1e-5, stop: np.ndarray | None = None,
-               start: np.ndarray | None = None, fine_step: float | None = None,
-               fine_span: float = 0.0) -> SurfaceHits:
+               start: np.ndarray | None = None,
+               fine: tuple[float, float] | None = None) -> SurfaceHits:
     """First surface of the field along rays (normalised origins, dirs float [R, 3], far [R]).
 
     The same march as geometry.surface.trace_surface with n_steps, but run in rounds of
@@ -182,9 +182,9 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     the march ends there (no surface beyond, e.g. near_surface_end), its steps still those
     of [near, far], so it finds what the full march finds before stop. start float [R] >=
     near: the march begins there (no surface before it, e.g. a mesh raster's depth less a
-    margin), its smallest step that of [near, far], except that with fine_step a ray that
-    starts past near takes steps down to min(that step, fine_step) while it is within
-    fine_span of its start: a guide says a surface is there, and a step longer than a thing
+    margin), its smallest step that of [near, far], except that with fine = (step, span) a
+    ray that starts past near takes steps down to min(that step, step) while it is within
+    span of its start: a guide says a surface is there, and a step longer than a thing
     jumps over it (a street's 100 m ray steps >= 1 m; a pole is 15 cm). t units; host arrays.
     """
     init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
@@ -195,11 +195,12 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     min_step = np.asarray(default_min_step(near_a, far, n_steps), np.float32)
     fine_until = None
     if start is not None:
-        guided = np.asarray(start, np.float32) > near_a
-        near_a = np.clip(np.asarray(start, np.float32), near_a, far)
-        if fine_step is not None:
-            fine_until = np.where(guided, near_a + np.float32(fine_span), -np.inf)
-            fine_min_step = np.minimum(min_step, np.float32(fine_step))
+        start = np.asarray(start, np.float32)
+        guided = start > near_a
+        near_a = np.clip(start, near_a, far)
+        if fine is not None:
+            fine_until = np.where(guided, near_a + np.float32(fine[1]), -np.inf)
+            fine_min_step = np.minimum(min_step, np.float32(fine[0]))
     miss_t = far
     if stop is not None:
         far = np.minimum(np.asarray(stop, np.float32), far)  # the march's end from here on
@@ -379,7 +380,7 @@ def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: n
     that leave the scene box first miss. With `empty`, rays that pass no cell near the
     surface miss at far without being traced (sky costs table look-ups only). start_m float
     [P]: z-depth m where each pixel's march begins (<= near_m: at near_m); fine_m (step,
-    span) m: trace_rays' fine_step and fine_span for the pixels with a start.
+    span) m: trace_rays' fine for the pixels with a start.
     """
     spec = FieldSpec.from_config(field_cfg)
     d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
@@ -397,7 +398,7 @@ def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: n
                      chunk=chunk, tol=1e-4,  # 1e-4 x scale: < 1 mm indoors
                      stop=None if stop is None else stop[traced],
                      start=None if start_m is None else np.asarray(start_m)[traced],
-                     **({} if fine_m is None else dict(fine_step=fine_m[0], fine_span=fine_m[1])))
+                     fine=fine_m)
     t, hit = far.astype(np.float32), np.zeros(len(uv), bool)
     points = (origins + far[:, None] * dirs).astype(np.float32)
     t[traced], hit[traced], points[traced] = sub.t, sub.hit, sub.points
