@@ -249,3 +249,11 @@ def test_a_guided_march_does_not_step_over_a_thing_thinner_than_its_step():
     assert np.all(np.abs(depth(8, coarse) - 0.85) > 0.05)  # stepped over: no sphere there
     fine = TraceGuide(ball.vertices, ball.faces, margin_m=0.06, step_m=0.01)
     np.testing.assert_allclose(depth(8, fine), truth, atol=1e-3)
+    # a face nearer than near + margin: the start is near itself, and the ray is still
+    # guided (its fine step holds), unlike a pixel without a face
+    close = TraceGuide(ball.vertices, ball.faces, margin_m=0.85, step_m=0.01)
+    np.testing.assert_allclose(close.start_m(K, c2w, h, w, 0.05), 0.05)
+    np.testing.assert_allclose(depth(8, close), truth, atol=1e-3)
+    away = c2w.copy()
+    away[:3, :3] = c2w[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # looking along -x: no face
+    assert not close.start_m(K, away, h, w, 0.05).any()

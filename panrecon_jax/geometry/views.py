@@ -180,12 +180,13 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     round_steps on the rays still marching only (host-side compaction): converged rays stop
     costing SDF queries, which is most of them after a few rounds. stop float [R] <= far:
     the march ends there (no surface beyond, e.g. near_surface_end), its steps still those
-    of [near, far], so it finds what the full march finds before stop. start float [R] >=
-    near: the march begins there (no surface before it, e.g. a mesh raster's depth less a
-    margin), its smallest step that of [near, far], except that with fine = (step, span) a
-    ray that starts past near takes steps down to min(that step, step) while it is within
-    span of its start: a guide says a surface is there, and a step longer than a thing
-    jumps over it (a street's 100 m ray steps >= 1 m; a pole is 15 cm). t units; host arrays.
+    of [near, far], so it finds what the full march finds before stop. start float [R]: a
+    ray with start >= near has a guide and begins there (no surface before it, e.g. a mesh
+    raster's depth less a margin); one below near has none and begins at near. The smallest
+    step is that of [near, far], except that with fine = (step, span) a guided ray takes
+    steps down to min(that step, step) while it is within span of its start: a guide says a
+    surface is there, and a step longer than a thing jumps over it (a street's 100 m ray
+    steps >= 1 m; a pole is 15 cm). t units; host arrays.
     """
     init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
     origins = np.asarray(origins, np.float32)
@@ -196,7 +197,7 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     fine_until = None
     if start is not None:
         start = np.asarray(start, np.float32)
-        guided = start > near_a
+        guided = start >= near_a
         near_a = np.clip(start, near_a, far)
         if fine is not None:
             fine_until = np.where(guided, near_a + np.float32(fine[1]), -np.inf)
@@ -379,8 +380,8 @@ def trace_pixels(params: dict, norm: SceneNorm, field_cfg, K: np.ndarray, c2w: n
     hits.t is the z-depth in metres of each hit (rays are K^-1 [u, v, 1], so t is z); rays
     that leave the scene box first miss. With `empty`, rays that pass no cell near the
     surface miss at far without being traced (sky costs table look-ups only). start_m float
-    [P]: z-depth m where each pixel's march begins (<= near_m: at near_m); fine_m (step,
-    span) m: trace_rays' fine for the pixels with a start.
+    [P]: z-depth m where each pixel's march begins (below near_m: no guide, at near_m);
+    fine_m (step, span) m: trace_rays' fine for the pixels with a guide.
     """
     spec = FieldSpec.from_config(field_cfg)
     d_world = camera.camera_dirs(K, uv) @ np.asarray(c2w, np.float64)[:3, :3].T
@@ -442,12 +443,13 @@ class TraceGuide:
 
     def start_m(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int,
                 near_m: float) -> np.ndarray:
-        """float32 [H * W] z-depth m to begin each pixel's march (near_m where no face)."""
+        """float32 [H * W] z-depth m to begin each pixel's march: >= near_m where a face is
+        (near_m where it is within margin_m of it), 0 where none (no guide: trace_rays)."""
         from panrecon_jax.association.visibility import mesh_depth
 
         d = mesh_depth(self.vertices, self.faces, K, c2w, (height, width),
                        near_m=near_m).reshape(-1)
-        return np.where(d > 0, np.maximum(d - self.margin_m, near_m), near_m).astype(np.float32)
+        return np.where(d > 0, np.maximum(d - self.margin_m, near_m), 0.0).astype(np.float32)
 
 
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
