@@ -204,6 +204,10 @@ def get_config() -> ml_collections.ConfigDict:
     # (0 = uniform, the paper; ours: sparse LiDAR gives few percent of rays a depth target)
     t.depth_ray_share = 0.0
     t.eikonal_samples = 0  # extra random points for the eikonal term (0 = ray samples only)
+    # stage 2's semantic loss weights each class by (median share / its share of the labelled
+    # pixels) ** this, clipped to [1 / max, max] (0 = unweighted, the paper; docs/method.md)
+    t.semantic_class_balance = 0.0
+    t.semantic_class_weight_max = 10.0
     t.device_frames_gib = 2.0  # training frames above this stay on the host (memory-mapped), each step's rays gathered there (train/batcher.py)
     t.devices = 1  # data-parallel devices: 1 = one, 0 = all local, n = the first n (rays sharded; train/parallel.py)
     # multi-host training (train/distributed.py): jax.distributed over all processes' devices,

@@ -98,6 +98,17 @@ def release_pages(array: np.ndarray) -> None:
         mapped.madvise(mmap.MADV_DONTNEED)
 
 
+def frames_bincount(array: np.ndarray, minlength: int, block: int = 64) -> np.ndarray:
+    """int64 [>= minlength] counts of each value of a non-negative integer frame stack
+    [N, ...], `block` frames at a time with pages dropped after each (like frames_max)."""
+    out = np.zeros(int(minlength), np.int64)
+    for start in range(0, array.shape[0], block):
+        c = np.bincount(np.asarray(array[start:start + block]).reshape(-1), minlength=out.size)
+        out = c + np.pad(out, (0, c.size - out.size))
+        release_pages(array)
+    return out
+
+
 def frames_max(array: np.ndarray, block: int = 64) -> int:
     """The largest value of a frame stack [N, ...] (0 if empty), `block` frames at a time
     with a memory-mapped stack's pages dropped after each block (release_pages), so

@@ -145,6 +145,12 @@ def config_problems(config) -> list[str]:
         share = _value(config, key)
         if not 0.0 <= share < 1.0:
             out.append(f"config.{key}={share!r}: expected a share {what}")
+    if float(config.train.semantic_class_balance) < 0:
+        out.append(f"config.train.semantic_class_balance={config.train.semantic_class_balance!r}"
+                   ": expected a power >= 0 (0 = no class weights)")
+    if float(config.train.semantic_class_weight_max) < 1:
+        out.append(f"config.train.semantic_class_weight_max="
+                   f"{config.train.semantic_class_weight_max!r}: expected >= 1")
     for key in ("field.grad_samples", "field.label_samples"):
         if int(_value(config, key)) < 0:
             out.append(f"config.{key}={_value(config, key)!r}: expected a count of samples "

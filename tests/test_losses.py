@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, strategies as st
 
 from panrecon_jax.field import losses
@@ -93,6 +94,44 @@ def test_cross_entropy_is_minus_log_of_the_labelled_probability():
     np.testing.assert_allclose(got, -(np.log(0.7) + np.log(0.5)) / 2, rtol=1e-6)
     empty = losses.cross_entropy(probs=probs, labels=labels, mask=jnp.asarray([False, False, True]))
     assert np.isfinite(float(empty)) and float(empty) > 10  # floored, not inf
+
+
+def test_class_weights_lift_rare_classes_and_keep_the_loss_scale():
+    counts = np.array([500, 9000, 900, 100, 0])  # unknown, three classes, one never labelled
+    flat = losses.class_weights(counts, power=0.0, max_weight=10.0)
+    np.testing.assert_allclose(flat, [0, 1, 1, 1, 0])  # power 0: the unweighted loss
+    w = losses.class_weights(counts, power=1.0, max_weight=100.0)
+    share = counts[1:4] / counts[1:4].sum()
+    np.testing.assert_allclose(w[1:4] / w[2], [900 / 9000, 1.0, 900 / 100], rtol=1e-5)
+    np.testing.assert_allclose(np.sum(share * w[1:4]), 1.0, rtol=1e-5)  # pixel mean 1
+    assert w[0] == 0 and w[4] == 0
+    capped = losses.class_weights(counts, power=1.0, max_weight=3.0)
+    np.testing.assert_allclose(capped[1:4] / capped[2], [1 / 3, 1.0, 3.0], rtol=1e-5)
+    half = losses.class_weights(counts, power=0.5, max_weight=100.0)
+    np.testing.assert_allclose(half[1:4] / half[2], np.sqrt(w[1:4] / w[2]), rtol=1e-5)
+    for bad in ({"power": -1.0, "max_weight": 10.0}, {"power": 1.0, "max_weight": 0.5}):
+        with pytest.raises(ValueError, match="power >= 0 and max_weight >= 1"):
+            losses.class_weights(counts, **bad)
+
+
+def test_weighted_cross_entropy_moves_the_optimum_towards_the_rare_label():
+    """One point labelled A in 40 % of its rays and B in 60 %: unweighted, the loss is lowest
+    at p(A) = 0.4; with A weighted 3x, at 3 * 0.4 / (3 * 0.4 + 0.6) = 2/3, so A wins."""
+    labels = jnp.asarray([1] * 4 + [2] * 6)
+    mask = jnp.ones(10, bool)
+    weight = jnp.asarray([0.0, 3.0, 1.0])
+    grid = np.linspace(0.01, 0.99, 981)
+
+    def loss(p_a, w):
+        probs = jnp.tile(jnp.asarray([[0.0, p_a, 1.0 - p_a]]), (10, 1))
+        return float(losses.cross_entropy(probs=probs, labels=labels, mask=mask,
+                                          class_weight=w))
+
+    assert abs(grid[np.argmin([loss(p, None) for p in grid])] - 0.4) < 2e-3
+    assert abs(grid[np.argmin([loss(p, weight) for p in grid])] - 2 / 3) < 2e-3
+    probs = jnp.asarray([[0.0, 0.5, 0.5]] * 10)
+    np.testing.assert_allclose(loss(0.5, weight), -(4 * 3 + 6 * 1) * np.log(0.5) / 10, rtol=1e-6)
+    assert float(losses.cross_entropy(probs=probs, labels=labels, mask=mask)) > 0
 
 
 def test_free_space_term_keeps_pushing_far_below_zero():

@@ -426,8 +426,43 @@ def test_stage2_frozen_trains_only_the_labels_with_the_full_steps_label_losses(r
     assert not frozen_state
 
 
+def test_class_balance_weights_the_semantic_loss_from_the_frames_label_counts(room):
+    """train.semantic_class_balance: the device data carries class_weight from all frames'
+    label pixels (the rare chair above the walls), the same rays' semantic loss changes, and
+    the step still trains; at 0 there are no weights (the paper's unweighted loss)."""
+    from panrecon_jax.config import class_registry
+    from panrecon_jax.field.losses import class_weights
+
+    config = make_config(**{"train.stage2_frozen": True})
+    balanced = make_config(**{"train.stage2_frozen": True, "train.semantic_class_balance": 1.0})
+    registry = class_registry(config)
+    data, norm = room
+    labelled = with_labels(data, registry)
+    thing = registry.thing_mask()
+    assert labelled.host_arrays(norm, thing_mask=thing, class_balance=(0.0, 10.0)).class_weight is None
+    host = labelled.host_arrays(norm, thing_mask=thing, class_balance=(1.0, 10.0))
+    counts = np.bincount(labelled.semantic.reshape(-1), minlength=thing.shape[0])
+    np.testing.assert_allclose(host.class_weight,
+                               class_weights(counts, power=1.0, max_weight=10.0))
+    chair, wall = registry.id_of("chair"), registry.id_of("wall")
+    assert host.class_weight[chair] > 1.0 > host.class_weight[wall] > 0
+    dev = jax.tree.map(jnp.asarray, host)
+    plain_dev = labelled_device_data(config, room)
+    _, plain = step_mod.make_train_step(config, stage=2)(fresh_state(config, 2), plain_dev)
+    fn = step_mod.make_train_step(balanced, stage=2)
+    state = fresh_state(balanced, 2)
+    sem = []
+    for _ in range(12):
+        state, m = fn(state, dev)
+        sem.append(float(m["semantic"]))
+    assert abs(sem[0] - float(plain["semantic"])) > 1e-4  # same rays, other weights
+    assert np.isfinite(sem).all() and sem[-1] < sem[0]
+
+
 @pytest.mark.parametrize("key, value, expect", [
     ("train.stage2_init", "scratch", "stage2_frozen=True keeps stage 1's geometry"),
+    ("train.semantic_class_balance", -0.5, "expected a power >= 0"),
+    ("train.semantic_class_weight_max", 0.5, "semantic_class_weight_max=0.5: expected >= 1"),
     ("train.device_frames_gib", -1.0, "device_frames_gib=-1.0: expected >= 0 GiB"),
     ("train.depth_ray_share", 1.0, "depth_ray_share=1.0: expected a share of each batch"),
 ])

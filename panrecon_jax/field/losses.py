@@ -77,14 +77,45 @@ def color_l2(*, pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Arra
     return masked_mean(jnp.sum((pred - target) ** 2, axis=-1), mask)
 
 
-def cross_entropy(*, probs: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
+def cross_entropy(*, probs: jax.Array, labels: jax.Array, mask: jax.Array,
+                  class_weight: jax.Array | None = None) -> jax.Array:
     """Mean -log u_l(x)[label] of composited probabilities probs [R, K], labels int [R].
 
     The composited distribution sums to the ray's opacity (<= 1), as in the paper, so the
     loss also asks label-carrying rays to be opaque in the (detached) label weights.
+    class_weight: float32 [K], each ray's term times its label's weight (None: all 1).
     """
-    p = jnp.take_along_axis(probs, labels.astype(jnp.int32)[:, None], axis=-1)[:, 0]
-    return masked_mean(-jnp.log(jnp.maximum(p, PROB_FLOOR)), mask)
+    labels = labels.astype(jnp.int32)
+    p = jnp.take_along_axis(probs, labels[:, None], axis=-1)[:, 0]
+    nll = -jnp.log(jnp.maximum(p, PROB_FLOOR))
+    if class_weight is not None:
+        nll = nll * class_weight[labels]
+    return masked_mean(nll, mask)
+
+
+def class_weights(counts: np.ndarray, *, power: float, max_weight: float) -> np.ndarray:
+    """Per-class weights float32 [C + 1] of the semantic loss from label pixel counts [C + 1].
+
+    Median-frequency balancing raised to `power` (0: every class 1, the paper; 1: Eigen &
+    Fergus), so a class labelled on few pixels (a street's poles) is not outvoted where a
+    big neighbour's masks spill onto it: w_c = (median f / f_c) ** power over the labelled
+    classes (f_c their shares of the labelled pixels, id 0 = unknown excluded), clipped to
+    [1 / max_weight, max_weight], then scaled so the pixel-weighted mean is 1 (the loss keeps
+    its scale). Unknown (0) and classes without pixels get 0.
+    """
+    counts = np.asarray(counts, np.float64).reshape(-1)
+    if power < 0 or max_weight < 1:
+        raise ValueError(f"class_weights: expected power >= 0 and max_weight >= 1, got "
+                         f"{power!r} and {max_weight!r}")
+    out = np.zeros(counts.shape, np.float64)
+    present = counts > 0
+    present[0] = False
+    if not present.any():
+        return out.astype(np.float32)
+    share = counts[present] / counts[present].sum()
+    w = np.clip((np.median(share) / share) ** float(power), 1.0 / max_weight, max_weight)
+    out[present] = w / np.sum(share * w)
+    return out.astype(np.float32)
 
 
 def feature_l2(*, pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:

@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from panrecon_jax.field.rays import Rays, camera_rays
-from panrecon_jax.streaming import (checked_frames, frames_max, release_pages,
+from panrecon_jax.field.losses import class_weights
+from panrecon_jax.streaming import (checked_frames, frames_bincount, frames_max, release_pages,
                                     save_npy_frames)
 
 
@@ -161,11 +162,13 @@ class TrainData:
                                                           depth_pixels=depth_pixels))
 
     def host_arrays(self, norm, *, thing_mask: np.ndarray | None = None,
-                    num_instances: int | None = None,
-                    depth_pixels: bool = False) -> "DeviceData":
+                    num_instances: int | None = None, depth_pixels: bool = False,
+                    class_balance: tuple[float, float] | None = None) -> "DeviceData":
         """The checked DeviceData as host numpy arrays (to_device's arguments), so a multi-host
         run can place each process's share of the frames itself (train/distributed.py).
-        depth_pixels: also the flat indices of the pixels with depth (depth_ray_share > 0)."""
+        depth_pixels: also the flat indices of the pixels with depth (depth_ray_share > 0).
+        class_balance: (power, max_weight) of the semantic loss's class weights from all
+        frames' label counts (field/losses.class_weights); None or power 0: no weights."""
         if self.has_labels:
             if thing_mask is None:
                 raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
@@ -179,6 +182,11 @@ class TrainData:
                 raise ValueError(f"TrainData.instance has id {top_id} but the "
                                  f"field has {num_instances} instance slots (ids 0.."
                                  f"{num_instances - 1}); raise config.field.max_instances")
+        weight = None
+        if self.has_labels and class_balance is not None and class_balance[0] > 0:
+            counts = frames_bincount(self.semantic, minlength=thing_mask.shape[0])
+            weight = class_weights(counts[:thing_mask.shape[0]], power=class_balance[0],
+                                   max_weight=class_balance[1])
         return DeviceData(
             rgb=self.rgb, depth=self.depth,
             K=np.asarray(self.K, np.float32), c2w=np.asarray(self.c2w, np.float32),
@@ -186,7 +194,7 @@ class TrainData:
             scale=np.asarray(norm.scale, np.float32),
             semantic=self.semantic, instance=self.instance, features=self.features,
             is_thing=None if thing_mask is None else np.asarray(thing_mask),
-            depth_pixels=self.depth_pixels() if depth_pixels else None)
+            depth_pixels=self.depth_pixels() if depth_pixels else None, class_weight=weight)
 
 
 def depth_rays(config) -> int:
@@ -230,6 +238,7 @@ class DeviceData(NamedTuple):
     features: jax.Array | None = None  # float16 [N, h, w, D]
     is_thing: jax.Array | None = None  # bool [C + 1]
     depth_pixels: jax.Array | None = None  # int32 [M] flat [N, H, W] indices with depth > 0
+    class_weight: jax.Array | None = None  # float32 [C + 1] semantic loss weight per class
 
     def without_frames(self) -> "DeviceData":
         """Only what a step given a host-gathered batch reads (center, scale, is_thing)."""

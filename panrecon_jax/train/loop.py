@@ -284,7 +284,12 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
                          "rays from the pixels with depth, but no training frame has depth")
     host_data = data.host_arrays(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
                                  num_instances=int(config.field.max_instances),
-                                 depth_pixels=n_depth > 0)
+                                 depth_pixels=n_depth > 0,
+                                 class_balance=(float(config.train.semantic_class_balance),
+                                                float(config.train.semantic_class_weight_max)))
+    if host_data.class_weight is not None:
+        log("  stage 2: semantic loss class weights " + ", ".join(
+            f"{name} {w:.2f}" for name, w in zip(registry.names, host_data.class_weight[1:])))
     optimizer = optimizer_for(config, stage=stage)
     state = init_state(initial_params(config, stage, init_params=init_params), optimizer,
                        int(config.seed))

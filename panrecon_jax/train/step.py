@@ -222,7 +222,8 @@ def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
 def _label_terms(out: dict, tgt: dict, data: DeviceData, spec: StepSpec) -> dict:
     """Stage 2's semantic, instance and (with features) feature losses of rendered rays."""
     sem = tgt["semantic"]
-    terms = {"semantic": losses.cross_entropy(probs=out["semantic"], labels=sem, mask=sem > 0),
+    terms = {"semantic": losses.cross_entropy(probs=out["semantic"], labels=sem, mask=sem > 0,
+                                              class_weight=data.class_weight),
              "instance": _instance_term(out, tgt, data, spec)}
     if "feature" in tgt:
         terms["feature"] = losses.feature_l2(pred=out["feature"], target=tgt["feature"],
