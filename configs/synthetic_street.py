@@ -46,6 +46,12 @@ def outdoor(c) -> None:
     # road: street seeds 0 / 2, same stage-1 and perception outputs, mesh mCov 31.2 / 27.2
     # with it, 39.5 / 36.7 without; 2D metrics within 0.3 (docs/method.md)
     c.association.vote_stuff_competes = False
+    # poles, people and bicycles hold < 1 % of the labelled pixels, and where a building's
+    # masks spill onto them their own masks are outvoted: stage 2 learnt building on poles.
+    # Stage 2's semantic loss class-balanced at power 0.25 (docs/method.md): street seeds
+    # 0-2 on the same stage-1, perception and association outputs, mIoU 49.4 -> 54.1, PQ^s
+    # 39.8 -> 43.0, mCov 27.7 -> 29.7 (power 0.5: 51.9, 38.8, 29.0)
+    c.train.semantic_class_balance = 0.25
 
 
 def get_config():
