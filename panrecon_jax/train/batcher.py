@@ -241,7 +241,8 @@ class DeviceData(NamedTuple):
     class_weight: jax.Array | None = None  # float32 [C + 1] semantic loss weight per class
 
     def without_frames(self) -> "DeviceData":
-        """Only what a step given a host-gathered batch reads (center, scale, is_thing)."""
+        """Only what a step given a host-gathered batch reads (center, scale, is_thing,
+        class_weight)."""
         return self._replace(rgb=None, depth=None, K=None, c2w=None, semantic=None,
                              instance=None, features=None, depth_pixels=None)
 
