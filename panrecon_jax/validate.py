@@ -145,22 +145,17 @@ def config_problems(config) -> list[str]:
         share = _value(config, key)
         if not 0.0 <= share < 1.0:
             out.append(f"config.{key}={share!r}: expected a share {what}")
-    if float(config.train.semantic_class_balance) < 0:
-        out.append(f"config.train.semantic_class_balance={config.train.semantic_class_balance!r}"
-                   ": expected a power >= 0 (0 = no class weights)")
-    if float(config.train.semantic_class_weight_max) < 1:
-        out.append(f"config.train.semantic_class_weight_max="
-                   f"{config.train.semantic_class_weight_max!r}: expected >= 1")
     for key in ("field.grad_samples", "field.label_samples"):
         if int(_value(config, key)) < 0:
             out.append(f"config.{key}={_value(config, key)!r}: expected a count of samples "
                        ">= 0 (0 = every sample)")
-    if float(config.export.trace_start_voxels) < 0:
-        out.append(f"config.export.trace_start_voxels={config.export.trace_start_voxels!r}: "
-                   "expected >= 0 mesh voxels (0 = trace from the camera)")
-    if float(config.export.trace_step_voxels) < 0:
-        out.append(f"config.export.trace_step_voxels={config.export.trace_step_voxels!r}: "
-                   "expected >= 0 mesh voxels (0 = the march's own step)")
+    for key, low, what in (
+            ("train.semantic_class_balance", 0, "a power >= 0 (0 = no class weights)"),
+            ("train.semantic_class_weight_max", 1, ">= 1"),
+            ("export.trace_start_voxels", 0, ">= 0 mesh voxels (0 = trace from the camera)"),
+            ("export.trace_step_voxels", 0, ">= 0 mesh voxels (0 = the march's own step)")):
+        if float(_value(config, key)) < low:
+            out.append(f"config.{key}={_value(config, key)!r}: expected {what}")
     if int(config.pipeline.profile_steps) < 1:
         out.append(f"config.pipeline.profile_steps must be >= 1 (training steps traced with "
                    f"pipeline.profile_dir), got {config.pipeline.profile_steps}")

@@ -129,9 +129,8 @@ def test_weighted_cross_entropy_moves_the_optimum_towards_the_rare_label():
 
     assert abs(grid[np.argmin([loss(p, None) for p in grid])] - 0.4) < 2e-3
     assert abs(grid[np.argmin([loss(p, weight) for p in grid])] - 2 / 3) < 2e-3
-    probs = jnp.asarray([[0.0, 0.5, 0.5]] * 10)
     np.testing.assert_allclose(loss(0.5, weight), -(4 * 3 + 6 * 1) * np.log(0.5) / 10, rtol=1e-6)
-    assert float(losses.cross_entropy(probs=probs, labels=labels, mask=mask)) > 0
+    np.testing.assert_allclose(loss(0.5, None), -np.log(0.5), rtol=1e-6)
 
 
 def test_free_space_term_keeps_pushing_far_below_zero():

@@ -439,7 +439,8 @@ def test_class_balance_weights_the_semantic_loss_from_the_frames_label_counts(ro
     data, norm = room
     labelled = with_labels(data, registry)
     thing = registry.thing_mask()
-    assert labelled.host_arrays(norm, thing_mask=thing, class_balance=(0.0, 10.0)).class_weight is None
+    off = labelled.host_arrays(norm, thing_mask=thing, class_balance=(0.0, 10.0))
+    assert off.class_weight is None
     host = labelled.host_arrays(norm, thing_mask=thing, class_balance=(1.0, 10.0))
     counts = np.bincount(labelled.semantic.reshape(-1), minlength=thing.shape[0])
     np.testing.assert_allclose(host.class_weight,
