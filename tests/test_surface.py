@@ -1,4 +1,4 @@
-"""Sphere tracing + optimistix bisection against closed-form ray intersections."""
+"""Sphere tracing + regula falsi against closed-form ray intersections."""
 
 import jax
 import jax.numpy as jnp
@@ -67,6 +67,37 @@ def test_rays_starting_inside_find_the_exit_and_near_limits_the_search():
     # far before the surface: no hit
     short = trace_surface(sphere, o, d, near=0.0, far=np.array([0.4, 0.2, 0.6]))
     np.testing.assert_array_equal(np.asarray(short.hit), [False, False, True])
+
+
+def test_refine_reaches_the_sphere_in_a_few_sdf_queries():
+    """From the march's brackets (up to 0.16 wide on a sphere of radius 0.5), regula falsi is
+    within 1e-4 after 5 SDF queries a ray; bisection would still be 0.16 / 2^5 = 5e-3 off."""
+    o, d = _rays(np.random.default_rng(5), 256)
+    t_ref, disc = _closed_form(o, d, RADIUS)
+    closest = np.sqrt(np.maximum(np.sum(o * o, 1) - np.sum(o * d, 1) ** 2 / np.sum(d * d, 1), 0))
+    both = (np.abs(closest - RADIUS) > 0.05) & (disc > 0)
+    out = trace_surface(sphere, o, d, near=0.0, far=10.0, n_steps=64, tol=1e-6, max_iter=5)
+    assert both.sum() > 50
+    np.testing.assert_allclose(np.asarray(out.t)[both], t_ref[both], atol=1e-4)
+
+
+def test_refine_finds_a_cube_whose_sdf_has_kinks():
+    """A cube's max(|x| - h) is not smooth across edges: every hit is still the slab
+    method's entry point (rays entering through the top, bottom and sides)."""
+    h = 0.4
+    rng = np.random.default_rng(6)
+    o = rng.uniform(-1.0, 1.0, (400, 3))
+    o[:, 2] = rng.choice([-2.0, 2.0], 400)  # above or below the cube
+    target = rng.uniform(-0.3, 0.3, (400, 3))  # every ray passes well inside
+    d = target - o
+    with np.errstate(divide="ignore"):
+        lo, hi = (-h - o) / d, (h - o) / d
+    enter = np.minimum(lo, hi).max(1)
+    leave = np.maximum(lo, hi).min(1)
+    out = trace_surface(lambda x: jnp.max(jnp.abs(x) - h, axis=-1), o, d, near=0.0, far=3.0,
+                        n_steps=48, tol=1e-6)
+    assert np.all(leave - enter > 0.1) and np.asarray(out.hit).all()
+    np.testing.assert_allclose(np.asarray(out.t), enter, atol=1e-4)
 
 
 def test_jitted_trace_compiles_once_for_new_ray_values():

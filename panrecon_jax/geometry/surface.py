@@ -1,12 +1,13 @@
-"""Ray-surface intersection of an SDF: sphere tracing to a bracket, then an optimistix root.
+"""Ray-surface intersection of an SDF: sphere tracing to a bracket, then regula falsi.
 
 Axis convention: rays along the leading axis; `origins`, `dirs` float [R, 3] in the SDF's
 coordinates (normalised, docs/conventions.md); `t` is the ray parameter, x = o + t d, so with
 unnormalised z = 1 camera directions t is z-depth. The march takes a fixed number of steps
-of max(step_scale |sdf| / |d|, min_step) and keeps the first sign change; bisection
-(optimistix.root_find) then refines t inside that bracket. Everything is jittable and
-vectorised over rays; `sdf_fn(x: [M, 3]) -> [M]` is called on all rays at once while
-marching and per ray (under vmap) while bisecting.
+of max(step_scale |sdf| / |d|, min_step) and keeps the first sign change; the Illinois
+variant of regula falsi then refines t inside that bracket, all rays at once. Near a
+surface the SDF is almost linear across a bracket, so it converges in 2-4 SDF queries a
+ray where bisection takes 8-11 (docs/method.md, "Sphere tracing"). Everything is jittable
+and vectorised over rays; `sdf_fn(x: [M, 3]) -> [M]` is called on all rays at once.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 
 SdfFn = Callable[[jax.Array], jax.Array]
 
@@ -40,7 +40,8 @@ class MarchState:
     s: jax.Array  # SDF at t
     lo: jax.Array  # bracket [lo, hi] around the first sign change (valid where found)
     hi: jax.Array
-    s_lo: jax.Array  # SDF at lo (its sign orients the bisection)
+    s_lo: jax.Array  # SDF at lo and hi (opposite signs where found)
+    s_hi: jax.Array
     found: jax.Array
 
     def done(self, far: jax.Array) -> jax.Array:
@@ -56,7 +57,7 @@ def march_init(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array,
                near: jax.Array) -> MarchState:
     """The state of rays origins, dirs float [R, 3] at t = near float [R]."""
     s0 = _sdf_along(sdf_fn, origins, dirs, near)
-    return MarchState(t=near, s=s0, lo=near, hi=near, s_lo=jnp.ones_like(s0), found=s0 == 0)
+    return MarchState(t=near, s=s0, lo=near, hi=near, s_lo=s0, s_hi=s0, found=s0 == 0)
 
 
 def march(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
@@ -77,37 +78,53 @@ def march(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
         found = st.found | cross
         return MarchState(t=jnp.where(found, st.t, t_new), s=jnp.where(found, st.s, s_new),
                           lo=jnp.where(cross, st.t, st.lo), hi=jnp.where(cross, t_new, st.hi),
-                          s_lo=jnp.where(cross, st.s, st.s_lo), found=found), None
+                          s_lo=jnp.where(cross, st.s, st.s_lo),
+                          s_hi=jnp.where(cross, s_new, st.s_hi), found=found), None
 
     state, _ = jax.lax.scan(body, state, None, length=n_steps)
     return state
 
 
 def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
-           far: jax.Array, *, tol: float = 1e-5, max_bisect: int = 40) -> SurfaceHits:
-    """Bisect (optimistix) each bracketed ray to its zero; unbracketed rays miss at far."""
+           far: jax.Array, *, tol: float = 1e-5, max_iter: int = 40) -> SurfaceHits:
+    """Each bracketed ray's zero by Illinois regula falsi; unbracketed rays miss at far.
+
+    A ray is done once its last step moved t by less than tol (t units) and |sdf| there is
+    below tol (SDF units), or its SDF is exactly 0; the loop ends when every ray is done or
+    after max_iter SDF queries. Every estimate stays inside the ray's bracket.
+    """
     found = state.found
-    # missed rays get the empty bracket [far, far] with the linear residual t - far,
-    # so bisection stops on them at once
-    lo = jnp.where(found, state.lo, far)
-    hi = jnp.where(found, state.hi, far)
-    side = -jnp.sign(jnp.where(state.s_lo == 0, 1.0, state.s_lo))  # makes g(lo) <= 0 <= g(hi)
+    a, b = jnp.where(found, state.lo, far), jnp.where(found, state.hi, far)
+    fa, fb = state.s_lo, state.s_hi
+    exact = found & ((fa == 0) | (fb == 0))
+    t0 = jnp.where(fa == 0, a, b)  # exact zeros, and the start of every other ray
+    done0 = ~found | exact
 
-    def residual(t, args):
-        o, d, sgn, ok, anchor = args
-        g = sgn * jnp.reshape(sdf_fn((o + t * d)[None, :]), ())
-        return jnp.where(ok, g, t - anchor)
+    def estimate(a, fa, b, fb):
+        denom = fb - fa
+        c = jnp.where(denom != 0, (a * fb - b * fa) / jnp.where(denom != 0, denom, 1.0),
+                      0.5 * (a + b))
+        return jnp.clip(c, jnp.minimum(a, b), jnp.maximum(a, b))
 
-    solver = optx.Bisection(rtol=0.0, atol=tol, flip=False)
+    def cond(carry):
+        i, _, _, _, _, _, done = carry
+        return (i < max_iter) & ~jnp.all(done)
 
-    def solve(o, d, sgn, ok, a, b):
-        sol = optx.root_find(residual, solver, 0.5 * (a + b), args=(o, d, sgn, ok, b),
-                             options=dict(lower=a, upper=b), max_steps=max_bisect,
-                             throw=False)
-        return sol.value
+    def body(carry):
+        i, a, fa, b, fb, t, done = carry
+        c = estimate(a, fa, b, fb)
+        fc = _sdf_along(sdf_fn, origins, dirs, c)
+        flip = jnp.sign(fc) != jnp.sign(fb)  # the root lies between b and c: a takes b
+        a_new = jnp.where(flip, b, a)
+        fa_new = jnp.where(flip, fb, 0.5 * fa)  # Illinois: halve a kept end's value
+        now = (jnp.abs(c - t) < tol) & (jnp.abs(fc) < tol) | (fc == 0)
+        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+        return (i + 1, keep(a_new, a), keep(fa_new, fa), keep(c, b), keep(fc, fb),
+                keep(c, t), done | now)
 
-    t = jax.vmap(solve)(origins, dirs, side, found, lo, hi)
-    t = jnp.where(found, jnp.clip(t, lo, hi), far)
+    carry = (jnp.int32(0), a, fa, b, fb, t0, done0)
+    t = jax.lax.while_loop(cond, body, carry)[5]
+    t = jnp.where(found, t, far)
     return SurfaceHits(t=t, hit=found, points=origins + t[:, None] * dirs)
 
 
@@ -118,11 +135,11 @@ def default_min_step(near, far, n_steps: int):
 
 def trace_surface(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, *, near, far,
                   n_steps: int = 64, min_step: float | None = None, step_scale: float = 1.0,
-                  tol: float = 1e-5, max_bisect: int = 40) -> SurfaceHits:
+                  tol: float = 1e-5, max_iter: int = 40) -> SurfaceHits:
     """First zero of the SDF along each ray in [near, far] (scalars or float [R]).
 
     origins, dirs: float [R, 3]; min_step: smallest march step in t units (default
-    (far - near) / n_steps, so the march always reaches far); tol: bisection tolerance in t
+    (far - near) / n_steps, so the march always reaches far); tol: refine's tolerance in t
     units and SDF units. Surfaces thinner than min_step can be stepped over.
     """
     origins = jnp.asarray(origins, jnp.float32)
@@ -138,4 +155,4 @@ def trace_surface(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, *, near, f
     min_step = jnp.broadcast_to(jnp.asarray(min_step, jnp.float32), (r,))
     state = march(sdf_fn, origins, dirs, march_init(sdf_fn, origins, dirs, near), far, min_step,
                   n_steps=n_steps, step_scale=step_scale)
-    return refine(sdf_fn, origins, dirs, state, far, tol=tol, max_bisect=max_bisect)
+    return refine(sdf_fn, origins, dirs, state, far, tol=tol, max_iter=max_iter)
