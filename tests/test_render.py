@@ -270,6 +270,23 @@ def test_query_points_matches_the_field_in_any_chunking(field):
     assert empty["rgb"].shape == (0, 3) and empty["semantic_logits"].shape[0] == 0
 
 
+def test_points_without_view_dirs_are_seen_against_the_sdf_gradient(field):
+    """query_points' default (zero dirs, one compiled function with the renders') gives the
+    colour seen along -grad, and differs from another view direction's."""
+    from panrecon_jax.geometry.views import query_points
+
+    spec, params, _ = field
+    norm = SceneNorm(np.zeros(3), 1.0, -np.ones(3), np.ones(3))
+    pts = np.random.default_rng(8).uniform(-0.6, 0.6, (40, 3))
+    x = jnp.asarray(pts, jnp.float32)
+    grad = model.sdf_and_grad(params, x, spec)[1]
+    along_grad = model.query(params, x, -grad, spec, labels=True)
+    got = query_points(params, pts, norm, spec, chunk=16)
+    np.testing.assert_allclose(got["rgb"], along_grad["rgb"], rtol=1e-5, atol=1e-6)
+    other = query_points(params, pts, norm, spec, view_dirs=np.tile([0.0, 0.0, 1.0], (40, 1)))
+    assert np.abs(other["rgb"] - got["rgb"]).max() > 1e-4
+
+
 def test_label_heads_on_the_top_samples_drop_only_the_lightest_weight(field):
     """label_samples = k composites labels over a ray's k heaviest samples: every label output
     moves by at most the dropped weight mass (times the largest value), geometry not at all."""

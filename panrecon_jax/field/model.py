@@ -234,7 +234,8 @@ def sdf_and_grad(params: dict, x_n: jax.Array, field_cfg):
 
 def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
           labels: bool = False) -> dict:
-    """Every head at points x_n float32 [M, 3], viewed along dirs_n float32 [M, 3] (any length).
+    """Every head at points x_n float32 [M, 3], viewed along dirs_n float32 [M, 3] (any length;
+    a zero one looks at the point from outside, against the SDF gradient: mesh vertices).
 
     Returns sdf [M], grad [M, 3] (ds/dx_n), rgb [M, 3] in [0, 1] and, with labels,
     semantic_logits [M, C + 1] (column = class id), feature [M, D], instance_logits [M, I].
@@ -247,7 +248,7 @@ def query(params: dict, x_n: jax.Array, dirs_n: jax.Array, field_cfg, *,
 
     grad, (s, _, psi_g) = jax.grad(geo, has_aux=True)(x_n)
     normal = _unit_normal(grad)
-    view = _unit(dirs_n)
+    view = jnp.where(jnp.any(dirs_n != 0, axis=-1, keepdims=True), _unit(dirs_n), -normal)
     psi_c = encode_t(params["grid"]["color"], _to01(x_n), spec.color)
     rgb = jax.nn.sigmoid(heads.mlp_apply_parts(
         params["color"], [(psi_c, True), (heads.sh_encoding(view, spec.dir_degree), False),

@@ -82,12 +82,12 @@ def drop_small_segments(semantic: np.ndarray, instance: np.ndarray, thing_mask: 
 
 
 @functools.lru_cache(maxsize=8)
-def _point_heads(spec: FieldSpec, labels: bool, dirs_from_grad: bool):
+def _point_heads(spec: FieldSpec, labels: bool):
+    """Jitted heads at points; one function for renders and mesh vertices (zero dirs_n)."""
+    keys = ("rgb", "grad") + (("semantic_logits", "instance_logits") if labels else ())
+
     def run(params, x_n, dirs_n):
-        if dirs_from_grad:  # look at the surface from outside: against the SDF gradient
-            dirs_n = -model.sdf_and_grad(params, x_n, spec)[1]
         q = model.query(params, x_n, dirs_n, spec, labels=labels)
-        keys = ("rgb", "grad") + (("semantic_logits", "instance_logits") if labels else ())
         return {k: q[k] for k in keys}
 
     return jax.jit(run)
@@ -102,9 +102,10 @@ def query_points(params: dict, points: np.ndarray, norm: SceneNorm, field_cfg, *
     gradient, i.e. looking at the surface from outside).
     """
     spec = FieldSpec.from_config(field_cfg)
-    fn = _point_heads(spec, bool(labels), view_dirs is None)
+    fn = _point_heads(spec, bool(labels))
     x_n = norm.to_normalized(np.asarray(points, np.float64).reshape(-1, 3)).astype(np.float32)
-    dirs = x_n if view_dirs is None else np.asarray(view_dirs, np.float32).reshape(-1, 3)
+    dirs = np.zeros_like(x_n) if view_dirs is None else \
+        np.asarray(view_dirs, np.float32).reshape(-1, 3)  # zero: against the SDF gradient
     if not len(x_n):  # one dummy point gives the keys and trailing shapes
         one = jax.device_get(fn(params, jnp.zeros((1, 3)), jnp.ones((1, 3))))
         return {k: v[:0] for k, v in one.items()}
