@@ -226,7 +226,8 @@ def load_params(config, stage: int, workdir_stage: str | Path) -> dict:
     if problem is not None:
         raise ValueError(f"{path}: checkpoint of stage {stage} is damaged ({problem}); run the "
                          "same command again to recompute the stage")
-    template = jax.device_get(initial_params(config, stage, init_params=None))
+    # shapes only: tracing the init is enough, compiling it (seconds) is not needed
+    template = jax.eval_shape(lambda: initial_params(config, stage, init_params=None))
     try:
         params = serialization.from_state_dict(template, raw["params"])
     except Exception as e:  # noqa: BLE001 - name the file whatever went wrong
