@@ -94,6 +94,47 @@ def _mesh_voxel_m(r) -> float:
     return extent * (1.0 + 2.0 * float(g.box_pad_frac)) / int(g.mesh_resolution)
 
 
+MESH_GEOMETRY = "mesh_geometry.json"  # stage1/: what its mesh and mesh metrics were made from
+
+
+def _geometry_fingerprint(r, params) -> str:
+    """sha256 of all that _mesh_of's mesh depends on: the SDF's params (geometry table and
+    SDF head), the field spec, the geometry config and the scene box."""
+    import hashlib
+    import json
+
+    import jax
+
+    from panrecon_jax.field.model import FieldSpec
+
+    h = hashlib.sha256(repr(FieldSpec.from_config(r.config.field)).encode())
+    h.update(json.dumps(r.config.geometry.to_dict(), sort_keys=True).encode())
+    n = r.norm
+    h.update(np.concatenate([np.ravel(n.center), [n.scale], np.ravel(n.bounds_min),
+                             np.ravel(n.bounds_max)]).astype(np.float64).tobytes())
+    for leaf in jax.tree.leaves({"grid": params["grid"]["geometry"], "sdf": params["sdf"]}):
+        a = np.ascontiguousarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _mesh_metric_settings(r) -> dict:
+    e = r.config.eval
+    return {"mesh_samples": int(e.mesh_samples), "fscore_threshold_m": float(e.fscore_threshold_m),
+            "cull_margin_m": float(e.cull_margin_m), "seed": int(r.config.seed)}
+
+
+def _stage1_geometry(r, params) -> dict | None:
+    """Stage 1's mesh record (MESH_GEOMETRY) if params' geometry is the one it was made
+    from (stage 2 with train.stage2_frozen leaves it as it was), else None."""
+    path = r.path("stage1", MESH_GEOMETRY)
+    if not path.is_file() or not r.path("stage1", "mesh.ply").is_file():
+        return None
+    record = wd.read_json(path)
+    return record if record.get("geometry_sha256") == _geometry_fingerprint(r, params) else None
+
+
 def _trace_guide(r, vertices: np.ndarray, faces: np.ndarray):
     """The renders' TraceGuide from the field's own mesh (None: export.trace_start_voxels 0)."""
     from panrecon_jax.geometry.views import TraceGuide
@@ -149,6 +190,9 @@ def run_stage1(r) -> None:
     if metrics is not None:
         wd.write_json(r.path("stage1", "mesh_metrics.json"), metrics)
         r.log("  stage-1 mesh vs GT: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+    wd.write_json(r.path("stage1", MESH_GEOMETRY), {
+        "geometry_sha256": _geometry_fingerprint(r, params), "mesh_metrics": metrics,
+        "mesh_metric_settings": _mesh_metric_settings(r)})
 
 
 # ---- association ------------------------------------------------------------------------
@@ -282,13 +326,18 @@ def run_export(r) -> None:
     """Panoptic mesh (+ coloured variants, GLB), point cloud, renders, classes.json."""
     from panrecon_jax.data.camera import up_from_cameras
     from panrecon_jax.export.stage import write_exports
-    from panrecon_jax.geometry.mesh import save_mesh_ply
+    from panrecon_jax.geometry.mesh import load_mesh_ply, save_mesh_ply
     from panrecon_jax.geometry.views import surface_render_fn, vertex_labels
     from panrecon_jax.train import loop
 
     params = loop.load_params(r.config, 2, r.path("stage2"))
-    mesh = _mesh_of(r, params)
-    save_mesh_ply(mesh, r.path("stage2", "mesh.ply"))
+    if _stage1_geometry(r, params) is not None:  # the same SDF: the same mesh, not re-extracted
+        mesh = load_mesh_ply(r.path("stage1", "mesh.ply"))
+        wd.copy_file(r.path("stage1", "mesh.ply"), r.path("stage2", "mesh.ply"))
+        r.log("  stage 2 kept stage 1's geometry: its mesh is stage 1's")
+    else:
+        mesh = _mesh_of(r, params)
+        save_mesh_ply(mesh, r.path("stage2", "mesh.ply"))
     thing = r.classes.thing_mask()
     params = _instances_from_head(r, params, np.asarray(mesh.vertices), thing)
     ic = _instance_class(r)
@@ -524,7 +573,9 @@ def run_eval(r) -> None:
                      "association_method": method + (" (REFERENCE: GT boxes)"
                                                      if method == "gt_boxes" else "")}
     details: dict = {}
-    geo = _mesh_metrics(r, mesh)
+    stage1 = _stage1_geometry(r, params)
+    geo = stage1["mesh_metrics"] if stage1 is not None and stage1.get(
+        "mesh_metric_settings") == _mesh_metric_settings(r) else _mesh_metrics(r, mesh)
     if geo is not None:
         metrics.update(geo)
     test = _test_scene(r)

@@ -77,6 +77,52 @@ def test_evaluate_reruns_eval_with_the_other_protocol(smoke_run):
     assert "authors" in (workdir / "eval" / "report.md").read_text()
 
 
+def test_export_and_eval_reuse_stage_ones_mesh_while_stage_two_keeps_the_geometry(smoke_run):
+    """train.stage2_frozen leaves the SDF as stage 1 made it: export takes stage 1's mesh
+    file instead of extracting the same one again, and eval its mesh metrics."""
+    workdir, _, metrics, _, logs2 = smoke_run
+    assert any("kept stage 1's geometry" in line for line in logs2)
+    assert (workdir / "stage2" / "mesh.ply").read_bytes() == \
+        (workdir / "stage1" / "mesh.ply").read_bytes()
+    stage1 = json.loads((workdir / "stage1" / "mesh_metrics.json").read_text())
+    assert {k: metrics[k] for k in stage1} == stage1
+
+
+def test_a_changed_geometry_is_meshed_anew(smoke_run, tmp_path):
+    """The record's fingerprint follows the geometry's params only (a changed table entry
+    changes it, a label head does not); a stage 2 that trains the geometry gets its own mesh."""
+    import shutil
+
+    import jax
+
+    from panrecon_jax import stages
+    from panrecon_jax.train import loop
+
+    workdir = tmp_path / "run"
+    shutil.copytree(smoke_run[0], workdir)
+    config = load_config("configs/smoke.py", {"workdir": str(workdir)})
+    r = pipeline.Run(config)
+    params = loop.load_params(config, 2, workdir / "stage2")
+    record = json.loads((workdir / "stage1" / stages.MESH_GEOMETRY).read_text())
+    assert stages._geometry_fingerprint(r, params) == record["geometry_sha256"]
+    heads = {**params, "instance": jax.tree.map(lambda v: np.asarray(v) + 1.0, params["instance"])}
+    assert stages._geometry_fingerprint(r, heads) == record["geometry_sha256"]
+    table = np.array(params["grid"]["geometry"])  # [rows, F]
+    table.reshape(-1)[0] += 1e-3
+    moved = {**params, "grid": {**params["grid"], "geometry": table}}
+    assert stages._geometry_fingerprint(r, moved) != record["geometry_sha256"]
+    logs = []
+    trained = load_config("configs/smoke.py", {"workdir": str(workdir),
+                                               "train.stage2_frozen": False,
+                                               "pipeline.rerun": "stage2,export,eval"})
+    metrics = pipeline.run(trained, log=logs.append)
+    assert any("export: done" in line for line in logs)
+    assert not any("kept stage 1's geometry" in line for line in logs)
+    params = loop.load_params(trained, 2, workdir / "stage2")
+    assert stages._geometry_fingerprint(r, params) != record["geometry_sha256"]
+    assert np.isfinite(metrics["chamfer_l1_cm"])
+
+
 def test_bad_stage_names_are_errors():
     with pytest.raises(ValueError, match="stop_after"):
         pipeline.run(load_config("configs/smoke.py", {"pipeline.stop_after": "stage3"}))
