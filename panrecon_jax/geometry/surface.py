@@ -6,7 +6,7 @@ unnormalised z = 1 camera directions t is z-depth. The march takes a fixed numbe
 of max(step_scale |sdf| / |d|, min_step) and keeps the first sign change; the Illinois
 variant of regula falsi then refines t inside that bracket, all rays at once. Near a
 surface the SDF is almost linear across a bracket, so it converges in 2-4 SDF queries a
-ray where bisection takes 8-11 (docs/method.md, "Sphere tracing"). Everything is jittable
+ray where bisection takes 8-11 (docs/method.md, "Sphere tracing: regula falsi"). Jittable
 and vectorised over rays; `sdf_fn(x: [M, 3]) -> [M]` is called on all rays at once.
 """
 

@@ -2,7 +2,7 @@
 
 Where the panoptic field meets its outputs: the export mesh gets a class, an instance and a
 colour per vertex from the heads queried at the vertex; test views are volume-rendered (as in
-training) for evaluation; novel views are sphere-traced (optimistix-refined) for export.
+training) for evaluation; novel views are sphere-traced (regula-falsi-refined) for export.
 Instance ids are the argmax over instance slots (slot 0 = none); pixels or vertices whose
 class is stuff (or unknown) get instance 0, so panoptic = semantic * 1000 + instance holds.
 """
