@@ -120,9 +120,31 @@ def _geometry_fingerprint(r, params) -> str:
 
 
 def _mesh_metric_settings(r) -> dict:
-    e = r.config.eval
-    return {"mesh_samples": int(e.mesh_samples), "fscore_threshold_m": float(e.fscore_threshold_m),
-            "cull_margin_m": float(e.cull_margin_m), "seed": int(r.config.seed)}
+    """What _mesh_metrics' numbers depend on besides the mesh: the metric's version and
+    settings, and the ground truth it compares with (GT mesh, eval poses, depth)."""
+    import hashlib
+
+    from panrecon_jax.evaluation.mesh import METRICS_VERSION
+
+    e, scene = r.config.eval, r.scene
+    gt = hashlib.sha256()
+    if scene.gt_mesh is not None:
+        n = len(scene.eval_c2w)
+        for a in (scene.gt_mesh.vertices, scene.gt_mesh.faces, scene.K, scene.eval_c2w,
+                  scene.eval_depth(0), scene.eval_depth(n - 1)):
+            gt.update(np.ascontiguousarray(a).tobytes())
+    return {"version": METRICS_VERSION, "mesh_samples": int(e.mesh_samples),
+            "fscore_threshold_m": float(e.fscore_threshold_m),
+            "cull_margin_m": float(e.cull_margin_m), "seed": int(r.config.seed),
+            "gt_sha256": gt.hexdigest() if scene.gt_mesh is not None else None}
+
+
+def _stage1_mesh_metrics(r, record: dict | None) -> dict | None:
+    """Stage 1's stored mesh metrics if they were made as eval would make them now."""
+    if record is None or record.get("mesh_metrics") is None:
+        return None
+    return record["mesh_metrics"] if record.get("mesh_metric_settings") == \
+        _mesh_metric_settings(r) else None
 
 
 def _stage1_geometry(r, params) -> dict | None:
@@ -131,8 +153,13 @@ def _stage1_geometry(r, params) -> dict | None:
     path = r.path("stage1", MESH_GEOMETRY)
     if not path.is_file() or not r.path("stage1", "mesh.ply").is_file():
         return None
-    record = wd.read_json(path)
-    return record if record.get("geometry_sha256") == _geometry_fingerprint(r, params) else None
+    try:
+        record = wd.read_json(path)
+    except (OSError, ValueError):  # damaged: recompute rather than trust or fail
+        return None
+    ok = isinstance(record, dict) and record.get("geometry_sha256") == \
+        _geometry_fingerprint(r, params)
+    return record if ok else None
 
 
 def _trace_guide(r, vertices: np.ndarray, faces: np.ndarray):
@@ -554,7 +581,8 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
 
 
 def run_eval(r) -> None:
-    """Held-out test views rendered from the final field, and the exported mesh, against GT."""
+    """Held-out test views rendered from the final field, and the exported mesh, against GT
+    (its geometry metrics stage 1's own while stage 2 kept stage 1's geometry and mesh)."""
     from panrecon_jax.evaluation.labels3d import mesh_label_metrics, observed_gt_in_run_ids
     from panrecon_jax.data.camera import up_from_cameras
     from panrecon_jax.export.meshes import read_labelled_ply
@@ -573,9 +601,9 @@ def run_eval(r) -> None:
                      "association_method": method + (" (REFERENCE: GT boxes)"
                                                      if method == "gt_boxes" else "")}
     details: dict = {}
-    stage1 = _stage1_geometry(r, params)
-    geo = stage1["mesh_metrics"] if stage1 is not None and stage1.get(
-        "mesh_metric_settings") == _mesh_metric_settings(r) else _mesh_metrics(r, mesh)
+    geo = _stage1_mesh_metrics(r, _stage1_geometry(r, params))  # the same mesh, if stage 2
+    if geo is None:                                              # kept stage 1's geometry
+        geo = _mesh_metrics(r, mesh)
     if geo is not None:
         metrics.update(geo)
     test = _test_scene(r)

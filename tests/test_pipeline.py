@@ -88,6 +88,26 @@ def test_export_and_eval_reuse_stage_ones_mesh_while_stage_two_keeps_the_geometr
     assert {k: metrics[k] for k in stage1} == stage1
 
 
+def test_stored_mesh_metrics_count_only_under_the_same_settings_and_ground_truth(smoke_run):
+    import dataclasses
+
+    from panrecon_jax import stages
+
+    workdir, config = smoke_run[0], smoke_run[1]
+    record = json.loads((workdir / "stage1" / stages.MESH_GEOMETRY).read_text())
+    r = pipeline.Run(config)
+    assert stages._stage1_mesh_metrics(r, record) == record["mesh_metrics"] is not None
+    more = load_config("configs/smoke.py", {"workdir": str(workdir), "eval.mesh_samples":
+                                            int(config.eval.mesh_samples) + 1})
+    assert stages._stage1_mesh_metrics(pipeline.Run(more), record) is None
+    moved = pipeline.Run(config)
+    gt = moved.scene.gt_mesh.copy()
+    gt.vertices = gt.vertices + 0.01
+    moved.scene = dataclasses.replace(moved.scene, gt_mesh=gt, validate=False)
+    assert stages._stage1_mesh_metrics(moved, record) is None
+    assert stages._stage1_mesh_metrics(r, {**record, "mesh_metrics": None}) is None
+
+
 def test_a_changed_geometry_is_meshed_anew(smoke_run, tmp_path):
     """The record's fingerprint follows the geometry's params only (a changed table entry
     changes it, a label head does not); a stage 2 that trains the geometry gets its own mesh."""
@@ -120,7 +140,13 @@ def test_a_changed_geometry_is_meshed_anew(smoke_run, tmp_path):
     assert not any("kept stage 1's geometry" in line for line in logs)
     params = loop.load_params(trained, 2, workdir / "stage2")
     assert stages._geometry_fingerprint(r, params) != record["geometry_sha256"]
-    assert np.isfinite(metrics["chamfer_l1_cm"])
+    import trimesh
+
+    ply = read_labelled_ply(workdir / "export" / "panoptic_mesh.ply")
+    fresh = stages._mesh_metrics(pipeline.Run(trained), trimesh.Trimesh(
+        ply["vertices"], ply["faces"], process=False))
+    assert {k: metrics[k] for k in fresh} == pytest.approx(fresh)  # measured, not stage 1's
+    assert fresh != record["mesh_metrics"]
 
 
 def test_bad_stage_names_are_errors():

@@ -100,6 +100,17 @@ def test_refine_finds_a_cube_whose_sdf_has_kinks():
     np.testing.assert_allclose(np.asarray(out.t), enter, atol=1e-4)
 
 
+def test_exact_zeros_at_near_and_at_a_march_step_are_the_hits():
+    """A plane 1 - z reached exactly: at near (the first SDF query is 0) and by a march step
+    of exactly |sdf| = 1 that lands on it; a NaN-free answer within the bracket either way."""
+    plane = lambda x: 1.0 - x[:, 2]  # noqa: E731
+    d = np.tile([[0.0, 0.0, 1.0]], (2, 1))
+    o = np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 0.0]])
+    out = trace_surface(plane, o, d, near=0.0, far=4.0, n_steps=16)
+    assert np.asarray(out.hit).all()
+    np.testing.assert_array_equal(np.asarray(out.t), [0.0, 1.0])
+
+
 def test_jitted_trace_compiles_once_for_new_ray_values():
     traces = []
 

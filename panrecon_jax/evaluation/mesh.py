@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 from panrecon_jax.data import camera
 
 DepthSource = np.ndarray | Callable[[int], np.ndarray]
+METRICS_VERSION = 1  # raise when mesh_metrics' numbers change: stored ones are then recomputed
 
 
 def observed_mask(points: np.ndarray, *, K: np.ndarray, c2w: np.ndarray, depth: DepthSource,

@@ -40,7 +40,7 @@ class MarchState:
     s: jax.Array  # SDF at t
     lo: jax.Array  # bracket [lo, hi] around the first sign change (valid where found)
     hi: jax.Array
-    s_lo: jax.Array  # SDF at lo and hi (opposite signs where found)
+    s_lo: jax.Array  # SDF at lo and hi (where found: opposite signs, or one of them 0)
     s_hi: jax.Array
     found: jax.Array
 
@@ -89,9 +89,11 @@ def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState
            far: jax.Array, *, tol: float = 1e-5, max_iter: int = 40) -> SurfaceHits:
     """Each bracketed ray's zero by Illinois regula falsi; unbracketed rays miss at far.
 
-    A ray is done once its last step moved t by less than tol (t units) and |sdf| there is
-    below tol (SDF units), or its SDF is exactly 0; the loop ends when every ray is done or
-    after max_iter SDF queries. Every estimate stays inside the ray's bracket.
+    A ray is done once its bracket is narrower than tol (t units), or its last step moved t
+    by less than tol and |sdf| there is below tol (SDF units), or its SDF is exactly 0; the
+    loop ends when every ray is done or after max_iter SDF queries. Every estimate stays
+    inside the ray's bracket (the midpoint where the secant is not finite, e.g. a NaN SDF).
+    A lax.while_loop: t is not reverse-differentiable (no caller differentiates it).
     """
     found = state.found
     a, b = jnp.where(found, state.lo, far), jnp.where(found, state.hi, far)
@@ -102,8 +104,8 @@ def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState
 
     def estimate(a, fa, b, fb):
         denom = fb - fa
-        c = jnp.where(denom != 0, (a * fb - b * fa) / jnp.where(denom != 0, denom, 1.0),
-                      0.5 * (a + b))
+        c = (a * fb - b * fa) / jnp.where(denom != 0, denom, 1.0)
+        c = jnp.where((denom != 0) & jnp.isfinite(c), c, 0.5 * (a + b))
         return jnp.clip(c, jnp.minimum(a, b), jnp.maximum(a, b))
 
     def cond(carry):
@@ -117,7 +119,8 @@ def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState
         flip = jnp.sign(fc) != jnp.sign(fb)  # the root lies between b and c: a takes b
         a_new = jnp.where(flip, b, a)
         fa_new = jnp.where(flip, fb, 0.5 * fa)  # Illinois: halve a kept end's value
-        now = (jnp.abs(c - t) < tol) & (jnp.abs(fc) < tol) | (fc == 0)
+        now = ((jnp.abs(c - t) < tol) & (jnp.abs(fc) < tol)) | (fc == 0) | \
+            (jnp.abs(c - a_new) < tol)  # the new bracket [a_new, c] is narrower than tol
         keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
         return (i + 1, keep(a_new, a), keep(fa_new, fa), keep(c, b), keep(fc, fb),
                 keep(c, t), done | now)
@@ -140,7 +143,7 @@ def trace_surface(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, *, near, f
 
     origins, dirs: float [R, 3]; min_step: smallest march step in t units (default
     (far - near) / n_steps, so the march always reaches far); tol: refine's tolerance in t
-    units and SDF units. Surfaces thinner than min_step can be stepped over.
+    units and SDF units, max_iter its most SDF queries a ray. Surfaces thinner than min_step can be stepped over.
     """
     origins = jnp.asarray(origins, jnp.float32)
     dirs = jnp.asarray(dirs, jnp.float32)

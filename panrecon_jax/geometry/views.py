@@ -223,7 +223,7 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
         state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
     t = miss_t.copy()
     found = np.flatnonzero(state.found)
-    if len(found):  # bisect the bracketed rays only; the rest miss at far
+    if len(found):  # refine the bracketed rays only; the rest miss at far
         t[found] = _in_chunks(lambda o, d, st, f: fin(params, o, d, st, f).t, found, chunk,
                               origins, dirs, state, far)
     return SurfaceHits(t=t, hit=np.asarray(state.found),
