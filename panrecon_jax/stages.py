@@ -140,11 +140,17 @@ def _mesh_metric_settings(r) -> dict:
 
 
 def _stage1_mesh_metrics(r, record: dict | None) -> dict | None:
-    """Stage 1's stored mesh metrics if they were made as eval would make them now."""
-    if record is None or record.get("mesh_metrics") is None:
+    """Stage 1's mesh_metrics.json if its record says they were made as eval would make
+    them now (None: no record, no file, or other settings or GT)."""
+    path = r.path("stage1", "mesh_metrics.json")
+    settings = None if record is None else record.get("mesh_metric_settings")
+    if not isinstance(settings, dict) or settings.get("gt_sha256") is None or \
+            not path.is_file() or settings != _mesh_metric_settings(r):
+        return None  # (no GT mesh: stage 1 wrote no metrics, any file there is another run's)
+    try:
+        return wd.read_json(path)
+    except (OSError, ValueError):  # damaged: recompute
         return None
-    return record["mesh_metrics"] if record.get("mesh_metric_settings") == \
-        _mesh_metric_settings(r) else None
 
 
 def _stage1_geometry(r, params) -> dict | None:
@@ -218,7 +224,7 @@ def run_stage1(r) -> None:
         wd.write_json(r.path("stage1", "mesh_metrics.json"), metrics)
         r.log("  stage-1 mesh vs GT: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
     wd.write_json(r.path("stage1", MESH_GEOMETRY), {
-        "geometry_sha256": _geometry_fingerprint(r, params), "mesh_metrics": metrics,
+        "geometry_sha256": _geometry_fingerprint(r, params),
         "mesh_metric_settings": _mesh_metric_settings(r)})
 
 

@@ -96,7 +96,8 @@ def test_stored_mesh_metrics_count_only_under_the_same_settings_and_ground_truth
     workdir, config = smoke_run[0], smoke_run[1]
     record = json.loads((workdir / "stage1" / stages.MESH_GEOMETRY).read_text())
     r = pipeline.Run(config)
-    assert stages._stage1_mesh_metrics(r, record) == record["mesh_metrics"] is not None
+    stored = json.loads((workdir / "stage1" / "mesh_metrics.json").read_text())
+    assert stages._stage1_mesh_metrics(r, record) == stored
     more = load_config("configs/smoke.py", {"workdir": str(workdir), "eval.mesh_samples":
                                             int(config.eval.mesh_samples) + 1})
     assert stages._stage1_mesh_metrics(pipeline.Run(more), record) is None
@@ -105,7 +106,12 @@ def test_stored_mesh_metrics_count_only_under_the_same_settings_and_ground_truth
     gt.vertices = gt.vertices + 0.01
     moved.scene = dataclasses.replace(moved.scene, gt_mesh=gt, validate=False)
     assert stages._stage1_mesh_metrics(moved, record) is None
-    assert stages._stage1_mesh_metrics(r, {**record, "mesh_metrics": None}) is None
+    path = workdir / "stage1" / "mesh_metrics.json"
+    try:  # stage 1 without metrics (no GT mesh then): nothing to reuse
+        path.rename(path.with_suffix(".bak"))
+        assert stages._stage1_mesh_metrics(r, record) is None
+    finally:
+        path.with_suffix(".bak").rename(path)
 
 
 def test_a_changed_geometry_is_meshed_anew(smoke_run, tmp_path):
@@ -146,7 +152,7 @@ def test_a_changed_geometry_is_meshed_anew(smoke_run, tmp_path):
     fresh = stages._mesh_metrics(pipeline.Run(trained), trimesh.Trimesh(
         ply["vertices"], ply["faces"], process=False))
     assert {k: metrics[k] for k in fresh} == pytest.approx(fresh)  # measured, not stage 1's
-    assert fresh != record["mesh_metrics"]
+    assert fresh != json.loads((workdir / "stage1" / "mesh_metrics.json").read_text())
 
 
 def test_bad_stage_names_are_errors():
