@@ -169,11 +169,15 @@ class TrainData:
         depth_pixels: also the flat indices of the pixels with depth (depth_ray_share > 0).
         class_balance: (power, max_weight) of the semantic loss's class weights from all
         frames' label counts (field/losses.class_weights); None or power 0: no weights."""
+        counts = None  # label pixels per class id, read once for the check and the weights
         if self.has_labels:
             if thing_mask is None:
                 raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
             thing_mask = np.asarray(thing_mask, bool)
-            top = frames_max(self.semantic)
+            if class_balance is not None and class_balance[0] > 0:
+                counts = frames_bincount(self.semantic, minlength=thing_mask.shape[0])
+            top = frames_max(self.semantic) if counts is None else \
+                int(np.flatnonzero(counts).max(initial=0))
             if top >= thing_mask.shape[0]:
                 raise ValueError(f"TrainData.semantic has class id {top} but the registry has "
                                  f"only {thing_mask.shape[0] - 1} classes")
@@ -182,11 +186,8 @@ class TrainData:
                 raise ValueError(f"TrainData.instance has id {top_id} but the "
                                  f"field has {num_instances} instance slots (ids 0.."
                                  f"{num_instances - 1}); raise config.field.max_instances")
-        weight = None
-        if self.has_labels and class_balance is not None and class_balance[0] > 0:
-            counts = frames_bincount(self.semantic, minlength=thing_mask.shape[0])
-            weight = class_weights(counts[:thing_mask.shape[0]], power=class_balance[0],
-                                   max_weight=class_balance[1])
+        weight = None if counts is None else class_weights(
+            counts[:thing_mask.shape[0]], power=class_balance[0], max_weight=class_balance[1])
         return DeviceData(
             rgb=self.rgb, depth=self.depth,
             K=np.asarray(self.K, np.float32), c2w=np.asarray(self.c2w, np.float32),
