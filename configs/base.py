@@ -33,6 +33,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.intrinsics = ()
     d.max_time_diff_s = 0.02  # TUM RGB-D: rgb / depth / pose timestamps associated within this
     d.test_every = 8  # every k-th frame is held out for evaluation (0 = none)
+    d.box_trim_percent = 0.05  # the scene box: depth returns dropped at each end of each axis, in percent, as outliers (ours)
     d.classes = ROOM_CLASSES  # the prompt list / class registry, in id order 1..C
     # Replica label ids -> names (index = raw id, 0 = void), mapped onto d.classes by name (ours)
     d.label_names = ()

@@ -39,7 +39,7 @@ def main(argv):
     config = _CONFIG.value
     scene = make_synthetic_scene(config)
     train_idx, _ = scene.split(int(config.data.test_every))
-    norm = scene.normalization()
+    norm = scene.normalization(trim=float(config.data.box_trim_percent))
     data = TrainData.from_scene(scene, train_idx)
     workdir = _WORKDIR.value or tempfile.mkdtemp(prefix="stage1_")
     t0 = time.perf_counter()

@@ -70,7 +70,8 @@ class Run:
             except (ValueError, KeyError, TypeError) as e:  # a pure function of the scene
                 self.log(f"  {path} is unreadable ({e}): recomputed from the scene")
         # the training frames alone bound the field: held-out views must not shape it
-        norm = self.scene.select(self.split[0]).normalization()
+        norm = self.scene.select(self.split[0]).normalization(
+            trim=float(self.config.data.box_trim_percent))
         wd.write_json(path, {**norm.to_json(), "scene_sha256": scene_fingerprint(self.scene)})
         return norm
 

@@ -140,7 +140,7 @@ def compare_propagation(config: ml_collections.ConfigDict, scene: Scene, workdir
     workdir = Path(workdir)
     features = perception_features(scene, config, workdir / "perception", patch=patch)
     data = TrainData.from_scene(scene).with_labels(semantic, instance, features)
-    norm = scene.normalization()
+    norm = scene.normalization(trim=float(config.data.box_trim_percent))
     t_data = time.perf_counter()
     init = None
     if config.train.stage2_init == "stage1":

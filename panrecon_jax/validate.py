@@ -165,7 +165,9 @@ def config_problems(config) -> list[str]:
                               ("first_frame", d.first_frame >= 0, ">= 0 (a frame number)"),
                               ("depth_scale", d.depth_scale > 0, "> 0 raw units per metre"),
                               ("depth_max", d.depth_max >= 0, ">= 0 m (0 = keep all)"),
-                              ("test_every", d.test_every >= 0, ">= 0 (0 = no test views)")):
+                              ("test_every", d.test_every >= 0, ">= 0 (0 = no test views)"),
+                              ("box_trim_percent", 0 <= d.box_trim_percent < 50,
+                               "a percentage in [0, 50) of the depth returns at each end")):
         if not ok:
             out.append(f"config.data.{key}={_value(config, 'data.' + key)!r}: expected {expected}")
     cells, block = config.association.sky_cells, config.geometry.block

@@ -236,3 +236,34 @@ def test_scene_fingerprint_follows_poses_and_images():
     moved.c2w = moved.c2w.copy()
     moved.c2w[3, 0, 3] += 0.01
     assert pipeline.scene_fingerprint(moved) != base
+
+
+def test_the_scene_box_trims_the_share_of_depth_returns_the_config_names(tmp_path):
+    """data.box_trim_percent = 0 bounds the field by every return (a LiDAR's range limits
+    them; the street's far end lay outside the trimmed box); the default drops outliers."""
+    boxes = {}
+    for trim in (0.05, 0.0):
+        config = load_config("configs/smoke.py", {"workdir": str(tmp_path / f"t{trim}"),
+                                                  "data.box_trim_percent": trim})
+        r = pipeline.Run(config, log=lambda s: None)
+        boxes[trim] = r.norm
+        pts = r.scene.select(r.split[0]).points()
+        stored = json.loads((r.dir / "scene_norm.json").read_text())
+        assert np.allclose(stored["bounds_max"], r.norm.bounds_max)
+    cams = r.scene.select(r.split[0]).c2w[:, :3, 3]
+    full_hi = np.maximum(pts.max(0), cams.max(0))
+    assert np.allclose(boxes[0.0].bounds_max, full_hi)
+    assert np.allclose(boxes[0.0].bounds_min, np.minimum(pts.min(0), cams.min(0)))
+    assert (boxes[0.05].bounds_max <= full_hi + 1e-9).all()
+    assert (boxes[0.05].bounds_max < full_hi - 1e-6).any()  # the default trimmed returns
+    assert boxes[0.0].scale > boxes[0.05].scale
+
+
+@pytest.mark.parametrize("trim", [-0.1, 50.0])
+def test_a_box_trim_outside_0_to_50_percent_is_reported_before_any_stage(trim):
+    from panrecon_jax.validate import config_problems
+
+    assert not [p for p in config_problems(load_config("configs/smoke.py")) if "box_trim" in p]
+    problems = config_problems(load_config("configs/smoke.py", {"data.box_trim_percent": trim}))
+    assert any(f"config.data.box_trim_percent={trim!r}: expected a percentage" in p
+               for p in problems), problems
