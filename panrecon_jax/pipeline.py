@@ -35,6 +35,19 @@ TRAINING_STAGES = ("stage1", "stage2")  # their checkpoints resume a damaged sta
 WRITTEN_LATER = {"stage2": ("mesh.ply",), "eval": ("timings.json",)}
 
 
+BOX_TRIM_KEY = "box_trim_percent"  # scene_norm.json: the data.box_trim_percent it was made with
+OLD_BOX_TRIM_PERCENT = 0.05  # what every scene_norm.json without the key was made with
+
+
+def stored_box_trim(workdir: str | Path) -> float | None:
+    """The data.box_trim_percent of the run's stored scene box (None: no readable box yet)."""
+    path = Path(workdir) / "scene_norm.json"
+    try:
+        return float(wd.read_json(path).get(BOX_TRIM_KEY, OLD_BOX_TRIM_PERCENT))
+    except (FileNotFoundError, ValueError, AttributeError, TypeError):
+        return None
+
+
 class Run:
     """One run's config, workdir and lazily built shared inputs (scene, split, norm)."""
 
@@ -70,9 +83,10 @@ class Run:
             except (ValueError, KeyError, TypeError) as e:  # a pure function of the scene
                 self.log(f"  {path} is unreadable ({e}): recomputed from the scene")
         # the training frames alone bound the field: held-out views must not shape it
-        norm = self.scene.select(self.split[0]).normalization(
-            trim=float(self.config.data.box_trim_percent))
-        wd.write_json(path, {**norm.to_json(), "scene_sha256": scene_fingerprint(self.scene)})
+        trim = float(self.config.data.box_trim_percent)
+        norm = self.scene.select(self.split[0]).normalization(trim=trim)
+        wd.write_json(path, {**norm.to_json(), "scene_sha256": scene_fingerprint(self.scene),
+                             BOX_TRIM_KEY: trim})
         return norm
 
     # ---- stage bookkeeping -------------------------------------------------------------

@@ -251,6 +251,7 @@ def input_problems(run, stages: Sequence[str], *, log: Callable[[str], None] | N
         problems.add_error(e)
         return problems.all_lines()
     _frame_problems(scene, problems, log)
+    _box_problems(run, problems)
     train, test = run.split
     if len(train) < MIN_TRAIN_FRAMES:
         problems.add(f"{scene.num_frames} frames with config.data.test_every="
@@ -264,6 +265,18 @@ def input_problems(run, stages: Sequence[str], *, log: Callable[[str], None] | N
     if "perception" in stages and len(train):
         _perception_problems(run, scene.select(train), problems)
     return problems.all_lines()
+
+
+def _box_problems(run, problems: Problems) -> None:
+    """The workdir's scene box must be the one the config asks for: every stage's geometry
+    lives in it, so a changed trim needs a new workdir."""
+    from panrecon_jax.pipeline import stored_box_trim
+
+    stored, want = stored_box_trim(run.dir), float(run.config.data.box_trim_percent)
+    if stored is not None and stored != want:
+        problems.add(f"config.data.box_trim_percent={want!r}, but {run.path('scene_norm.json')} "
+                     f"holds the scene box of {stored!r}, which the run's stages were made in: "
+                     f"use a new workdir for another box (or set it back to {stored!r})")
 
 
 def _frame_problems(scene, problems: Problems, log: Callable[[str], None]) -> None:

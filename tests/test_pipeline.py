@@ -257,6 +257,22 @@ def test_the_scene_box_trims_the_share_of_depth_returns_the_config_names(tmp_pat
     assert (boxes[0.05].bounds_max <= full_hi + 1e-9).all()
     assert (boxes[0.05].bounds_max < full_hi - 1e-6).any()  # the default trimmed returns
     assert boxes[0.0].scale > boxes[0.05].scale
+    # a workdir keeps the box its stages were made in: another trim is refused up front
+    from panrecon_jax.validate import input_problems
+
+    other = load_config("configs/smoke.py", {"workdir": str(tmp_path / "t0.05"),
+                                             "data.box_trim_percent": 0.0})
+    problems = input_problems(pipeline.Run(other, log=lambda s: None), ["stage1"])
+    assert any("config.data.box_trim_percent=0.0, but" in p and "scene_norm.json" in p
+               and "holds the scene box of 0.05" in p for p in problems), problems
+    same = load_config("configs/smoke.py", {"workdir": str(tmp_path / "t0.05")})
+    assert not [p for p in input_problems(pipeline.Run(same, log=lambda s: None), ["stage1"])
+                if "box_trim" in p]
+    legacy = tmp_path / "t0.05" / "scene_norm.json"  # made before the key was recorded
+    record = json.loads(legacy.read_text())
+    del record["box_trim_percent"]
+    legacy.write_text(json.dumps(record))
+    assert pipeline.stored_box_trim(legacy.parent) == 0.05
 
 
 @pytest.mark.parametrize("trim", [-0.1, 50.0])
