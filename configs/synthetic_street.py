@@ -52,6 +52,13 @@ def outdoor(c) -> None:
     # 0-2 on the same stage-1, perception and association outputs, mIoU 49.4 -> 54.1, PQ^s
     # 39.8 -> 43.0, mCov 27.7 -> 29.7 (power 0.5: 51.9, 38.8, 29.0)
     c.train.semantic_class_balance = 0.25
+    # the scene box holds every depth return (the room's default trims 0.05 % at each end of
+    # each axis as outliers; a LiDAR's range limit bounds its returns): trimmed, the street's
+    # box ended 15 m short of the far end the last cameras see (seed 0: x 155 of 170 m), and
+    # that GT, 2-10 m from any mesh, was half of Comp. Street seeds 0-2 from the same
+    # perception outputs: Chamfer-L1 16.8 -> 14.5 cm (15.0 -> 9.5, 18.1 -> 15.4, 17.2 ->
+    # 18.5), labels within their spread (docs/method.md)
+    c.data.box_trim_percent = 0.0
 
 
 def get_config():
