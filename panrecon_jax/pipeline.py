@@ -40,11 +40,12 @@ OLD_BOX_TRIM_PERCENT = 0.05  # what every scene_norm.json without the key was ma
 
 
 def stored_box_trim(workdir: str | Path) -> float | None:
-    """The data.box_trim_percent of the run's stored scene box (None: no readable box yet)."""
+    """The data.box_trim_percent of the run's stored scene box (None: no readable box yet;
+    an unusable workdir is reported by its own check)."""
     path = Path(workdir) / "scene_norm.json"
     try:
         return float(wd.read_json(path).get(BOX_TRIM_KEY, OLD_BOX_TRIM_PERCENT))
-    except (FileNotFoundError, ValueError, AttributeError, TypeError):
+    except (OSError, ValueError, AttributeError, TypeError):
         return None
 
 
