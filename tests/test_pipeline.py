@@ -250,6 +250,7 @@ def test_the_scene_box_trims_the_share_of_depth_returns_the_config_names(tmp_pat
         pts = r.scene.select(r.split[0]).points()
         stored = json.loads((r.dir / "scene_norm.json").read_text())
         assert np.allclose(stored["bounds_max"], r.norm.bounds_max)
+        assert stored["box_trim_percent"] == trim and pipeline.stored_box_trim(r.dir) == trim
     cams = r.scene.select(r.split[0]).c2w[:, :3, 3]
     full_hi = np.maximum(pts.max(0), cams.max(0))
     assert np.allclose(boxes[0.0].bounds_max, full_hi)
