@@ -31,7 +31,9 @@ import numpy as np  # noqa: E402
 
 from machine_info import machine  # noqa: E402
 
-from panrecon_jax.stages import CLASS_MCOV  # noqa: E402
+from panrecon_jax.stages import CLASS_MCOV, class_key  # noqa: E402
+
+RAW_CLASS_MCOV = "input_raw_"  # + stages.class_key: a class's per-frame mCov of the raw masks
 
 SCENES = {"room": "configs/synthetic_room.py", "street": "configs/synthetic_street.py"}
 WORLDS = {
@@ -53,6 +55,8 @@ ROWS = (
     ("input_raw_pq", "input: raw masks PQ (per frame)", "%"),
     ("input_corrected_miou", "input: corrected labels mIoU (per frame)", "%"),
     ("input_corrected_pq", "input: associated labels PQ (per frame)", "%"),
+    ("input_raw_mcov", "input: raw masks mCov (per frame)", "%"),
+    ("input_corrected_mcov", "input: associated labels mCov (per frame)", "%"),
     *((f"time_{s}", f"time {s}", "s") for s in (*STAGES, "total")),
 )
 
@@ -97,8 +101,12 @@ def input_quality(workdir: Path) -> dict:
     raw, _ = load_perception(workdir, train.names)
     q_raw = frame_quality(raw, gt_sem, gt_ins, registry)
     q_cor = frame_quality(load_association(workdir).associated, gt_sem, gt_ins, registry)
-    return {"input_raw_miou": 100 * q_raw["miou"], "input_raw_pq": 100 * q_raw["pq"],
-            "input_corrected_miou": 100 * q_cor["miou"], "input_corrected_pq": 100 * q_cor["pq"]}
+    out = {"input_raw_miou": 100 * q_raw["miou"], "input_raw_pq": 100 * q_raw["pq"],
+           "input_corrected_miou": 100 * q_cor["miou"], "input_corrected_pq": 100 * q_cor["pq"],
+           "input_raw_mcov": 100 * q_raw["mcov"], "input_corrected_mcov": 100 * q_cor["mcov"]}
+    for c, v in q_raw["mcov_class"].items():  # what the thin things' masks give the method
+        out[RAW_CLASS_MCOV + class_key(registry, c)] = 100 * v
+    return out
 
 
 def collect(workdir: Path) -> dict:
@@ -133,7 +141,11 @@ def markdown(table: dict, world: str, seeds: list[int]) -> str:
              "seed)." + (f" Seeds {missing} have no finished run." if missing else ""), "",
              "| metric | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
     per_class = sorted({k for s in scenes for k in table[s] if k.startswith(CLASS_MCOV)})
-    rows = (*ROWS, *((k, f"mCov of {k[len(CLASS_MCOV):]} (path views)", "%") for k in per_class))
+    raw_class = sorted({k for s in scenes for k in table[s]
+                        if k.startswith(RAW_CLASS_MCOV + CLASS_MCOV)})
+    rows = (*ROWS, *((k, f"mCov of {k[len(CLASS_MCOV):]} (path views)", "%") for k in per_class),
+            *((k, f"input: raw masks mCov of {k[len(RAW_CLASS_MCOV + CLASS_MCOV):]} (per frame)",
+               "%") for k in raw_class))
     for key, label, unit in rows:
         if not any(key in table[s] for s in scenes):
             continue

@@ -1,4 +1,4 @@
-"""Frame-level quality of the simulated Grounded-SAM presets: mIoU, mAcc, PQ in percent.
+"""Frame-level quality of the simulated Grounded-SAM presets: mIoU, mAcc, PQ, mCov in percent.
 
   python experiments/perception_quality.py [--config configs/synthetic_room.py] [--seeds 0,1,2]
       [--config.perception.simulated.persistence=0.5] [--json]
@@ -27,7 +27,7 @@ _SEEDS = flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds (config.seed) to ave
 _JSON = flags.DEFINE_bool("json", False, "Print one JSON object instead of a table.")
 _OUT = flags.DEFINE_string("out", "runs/perception_quality", "Folder for the overlay PNGs.")
 _OVERLAYS = flags.DEFINE_integer("overlays", 4, "Frames (evenly spaced) with an overlay.")
-METRICS = ("miou", "macc", "pq", "miou_pooled", "macc_pooled")
+METRICS = ("miou", "macc", "pq", "miou_pooled", "macc_pooled", "mcov")
 
 
 def write_overlays(scene, registry, preset: str, labels, truth) -> None:
@@ -77,11 +77,12 @@ def main(argv):
     print(f"Simulated Grounded-SAM on {scene.name} ({scene.num_frames} frames, "
           f"{scene.height}x{scene.width}), persistence {persistence}, raw per-frame labels vs "
           f"GT, frame-averaged, mean ± std over seeds {','.join(map(str, seeds))}:\n")
-    print("| preset | persistence | mIoU | mAcc | PQ | mIoU (pooled) | per-seed mIoU |")
-    print("|---|---|---|---|---|---|---|")
+    print("| preset | persistence | mIoU | mAcc | PQ | mIoU (pooled) | mCov (things) | "
+          "per-seed mIoU |")
+    print("|---|---|---|---|---|---|---|---|")
     for p, r in results.items():
         cells = " | ".join(f"{np.mean(r[k]):.1f} ± {np.std(r[k]):.1f}"
-                           for k in ("miou", "macc", "pq", "miou_pooled"))
+                           for k in ("miou", "macc", "pq", "miou_pooled", "mcov"))
         print(f"| {p} | {persistence} | {cells} | {', '.join(f'{v:.1f}' for v in r['miou'])} |")
 
 

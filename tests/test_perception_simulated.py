@@ -446,3 +446,32 @@ def test_a_bleeding_mask_spills_into_the_same_class_in_every_view(persistence):
         assert all(len(v) <= 1 for v in into.values()), into
     else:  # in some views the floor, in others the wall
         assert both > 0.5, into
+
+
+def test_frame_coverage_scores_each_gt_thing_per_frame_by_its_best_mask():
+    """A chair found exactly in both frames, a second chair missed in one and found at twice
+    its area in the other: mCov pools the four instance-frames (1, 1, 0, 0.5)."""
+    from panrecon_jax.data.classes import ClassRegistry
+    from panrecon_jax.perception.labels import FrameLabels
+
+    registry = ClassRegistry.from_specs(["wall|wall|stuff", "chair|chair|thing"])
+    wall, chair = registry.id_of("wall"), registry.id_of("chair")
+    gs = np.full((8, 8), wall, np.int64)
+    gi = np.zeros((8, 8), np.int64)
+    gs[0:2, 0:2], gi[0:2, 0:2] = chair, 7
+    gs[5:7, 5:7], gi[5:7, 5:7] = chair, 9
+    gi[4:6, 0:4] = 3  # a stuff instance id on the wall: not a thing, not scored
+
+    def frame(boxes):
+        sem = np.full((8, 8), wall, np.uint16)
+        inst = np.zeros((8, 8), np.uint16)
+        for k, (r0, r1, c0, c1) in enumerate(boxes, start=1):
+            sem[r0:r1, c0:c1], inst[r0:r1, c0:c1] = chair, k
+        n = len(boxes)
+        return FrameLabels(sem, inst, np.r_[0, [chair] * n].astype(np.int32),
+                           np.r_[0.0, [0.9] * n].astype(np.float32))
+
+    labels = [frame([(0, 2, 0, 2)]), frame([(0, 2, 0, 2), (5, 7, 3, 7)])]
+    q = frame_quality(labels, [gs, gs], [gi, gi], registry)
+    assert q["mcov"] == pytest.approx((1 + 1 + 0 + 0.5) / 4)
+    assert q["mcov_class"] == {chair: pytest.approx(0.625)}

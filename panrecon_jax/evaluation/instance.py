@@ -72,19 +72,30 @@ def coverage_by_class(pred_inst: np.ndarray, gt_inst: np.ndarray, gt_sem: np.nda
     frequent known GT class (> 0) over its pixels (or vertices); instances on unknown
     pixels only are left out. cov: coverage(pred_inst, gt_inst) if already computed.
     """
+    cov = coverage(pred_inst, gt_inst) if cov is None else cov
+    per: dict[int, list[float]] = {}
+    for cls, iou in class_ious(cov, gt_instance_classes(gt_inst, gt_sem)):
+        per.setdefault(cls, []).append(iou)
+    return {c: float(np.mean(v)) for c, v in sorted(per.items())}
+
+
+def gt_instance_classes(gt_inst: np.ndarray, gt_sem: np.ndarray) -> dict[int, int]:
+    """{GT instance id: its most frequent known GT class (> 0)}; ids on unknown pixels only
+    are left out. gt_inst, gt_sem: integer ids of one shape."""
     if np.shape(gt_sem) != np.shape(gt_inst):
         raise ValueError(f"gt_sem {np.shape(gt_sem)} and gt_inst {np.shape(gt_inst)} must "
                          "have the same shape")
-    cov = coverage(pred_inst, gt_inst) if cov is None else cov
     g = _ids("gt_inst", gt_inst)
     sem = _ids("gt_sem", gt_sem)
     sel = (g > 0) & (sem > 0)
     gt_ids, g_idx = np.unique(g[sel], return_inverse=True)
     n_cls = int(sem.max(initial=0)) + 1
     votes = np.bincount(g_idx.reshape(-1) * n_cls + sem[sel], minlength=len(gt_ids) * n_cls)
-    cls_of = dict(zip(gt_ids.tolist(), votes.reshape(len(gt_ids), n_cls).argmax(1).tolist()))
-    per: dict[int, list[float]] = {}
-    for gid, iou in zip(cov["gt_ids"].tolist(), cov["per_gt_iou"].tolist()):
-        if gid in cls_of:
-            per.setdefault(int(cls_of[gid]), []).append(float(iou))
-    return {c: float(np.mean(v)) for c, v in sorted(per.items())}
+    return dict(zip(gt_ids.tolist(), votes.reshape(len(gt_ids), n_cls).argmax(1).tolist()))
+
+
+def class_ious(cov: dict, classes_of: dict[int, int]) -> list[tuple[int, float]]:
+    """(class id, best IoU) of each GT instance of a coverage() result that has a class."""
+    return [(int(classes_of[gid]), float(iou))
+            for gid, iou in zip(cov["gt_ids"].tolist(), cov["per_gt_iou"].tolist())
+            if gid in classes_of]

@@ -6,7 +6,11 @@ pixel is a miss. `miou`, `macc`: per-frame mIoU / mAcc (over the classes present
 frame's GT), averaged over frames. `pq`: per-frame PQ (Panoptic Lifting protocol, IoU > 0.5;
 ids are per-frame before association), averaged over frames. `miou_pooled`, `macc_pooled`:
 from the confusion summed over all frames (dominated by rare large errors, e.g. one wall
-called ceiling, so noisier across seeds). All values in [0, 1].
+called ceiling, so noisier across seeds). `mcov`, `mcov_class` ({class id: value}): each GT
+thing instance in each frame scored by its best IoU with any mask of the frame (the eval's
+mCov, evaluation/instance.py, with the frame as the unit), averaged over all instance-frames:
+how much of the thin things the per-frame masks give the association to work with. All
+values in [0, 1].
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from panrecon_jax.data.classes import ClassRegistry
+from panrecon_jax.evaluation.instance import class_ious, coverage, gt_instance_classes
 from panrecon_jax.evaluation.panoptic import panoptic_quality
 from panrecon_jax.evaluation.semantic import confusion, miou_macc
 from panrecon_jax.perception.label_prep import prepare_labels
@@ -36,6 +41,7 @@ def frame_quality(labels: Sequence[FrameLabels], gt_semantic: Sequence[np.ndarra
     total = np.zeros((c + 1, c + 1), np.int64)
     per_frame = []  # (miou, macc, pq) of frames with labelled GT
     thing = registry.thing_mask()
+    covered: list[tuple[int, float]] = []  # (class, best IoU) of every GT thing instance-frame
     for lab, gs, gi in zip(labels, gt_semantic, gt_instance):
         conf = confusion(lab.semantic, gs, c)
         total += conf
@@ -43,12 +49,20 @@ def frame_quality(labels: Sequence[FrameLabels], gt_semantic: Sequence[np.ndarra
             sem = miou_macc(conf)
             pq = panoptic_quality(lab.semantic, lab.instance, gs, gi, thing_mask=thing)["pq"]
             per_frame.append((sem["miou"], sem["macc"], pq))
+        gs = np.asarray(gs, np.int64)
+        things = np.where(thing[gs], np.asarray(gi, np.int64), 0)
+        covered += class_ious(coverage(lab.instance, things), gt_instance_classes(things, gs))
     if not per_frame:
         raise ValueError("no frame has labelled ground truth in the prompt classes")
     miou, macc, pq = np.mean(per_frame, axis=0)
     pooled = miou_macc(total)
+    by_class: dict[int, list[float]] = {}
+    for cls, iou in covered:
+        by_class.setdefault(cls, []).append(iou)
     return dict(miou=float(miou), macc=float(macc), pq=float(pq), miou_pooled=pooled["miou"],
-                macc_pooled=pooled["macc"], frames=len(per_frame))
+                macc_pooled=pooled["macc"], frames=len(per_frame),
+                mcov=float(np.mean([iou for _, iou in covered])) if covered else float("nan"),
+                mcov_class={k: float(np.mean(v)) for k, v in sorted(by_class.items())})
 
 
 def simulated_quality(scene, config, preset: str) -> tuple[dict, list[FrameLabels], list]:
