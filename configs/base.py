@@ -186,9 +186,10 @@ def get_config() -> ml_collections.ConfigDict:
     t.geometry_lr_scale = 1.0  # x lr_grid / lr_decoder for the geometry table and SDF head (ours; the street keeps 1: 0.3 trained slower)
     t.lr_xi = 1e-2  # ours: PR++ 1e-3 over 20k+ steps; in a few hundred xi barely sharpens
     t.lr_decay_final = 0.1  # exponential decay to this fraction at the last step
+    # distortion: mip-NeRF 360's loss on weight spread along each ray (ours, off = the paper)
     t.weights = ml_collections.ConfigDict(dict(depth=2.5, sdf_near=30.0, sdf_far=10.0,
                                                eikonal=1.0, color=30.0, semantic=80.0,
-                                               instance=80.0, feature=80.0))
+                                               instance=80.0, feature=80.0, distortion=0.0))
     t.stage2_init = "stage1"  # stage1 | scratch
     # stage 2 from stage 1 continues the geometry at stage 1's final rate (ours; 0.1 = lr_decay_final): a restart at
     # the full rate moved every table entry by ~lr in the first Adam steps and undid stage 1

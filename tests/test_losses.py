@@ -143,3 +143,36 @@ def test_free_space_term_keeps_pushing_far_below_zero():
     grad = jax.grad(lambda x: losses.sdf_loss_terms(sdf=x, b=b, tau=TAU, beta=BETA)[0].sum())(s)
     assert np.all(np.isfinite(per)) and np.all(np.isfinite(grad))
     np.testing.assert_allclose(grad[2:], -BETA * np.exp(10.0), rtol=1e-4)  # never zero
+
+
+def distortion_reference(w: np.ndarray, m: np.ndarray, d: np.ndarray) -> float:
+    """mip-NeRF 360: sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i, per ray, float64 loops."""
+    out = 0.0
+    for i in range(len(w)):
+        out += w[i] ** 2 * d[i] / 3.0
+        for j in range(len(w)):
+            out += w[i] * w[j] * abs(m[i] - m[j])
+    return out
+
+
+@given(st.integers(0, 2**31 - 1))
+def test_distortion_matches_the_double_sum_and_is_lowest_for_one_surface(seed):
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, 20.0, (3, 12)), axis=-1)
+    width = np.diff(t, axis=-1, append=t[:, -1:])
+    mid = t + width / 2
+    w = rng.dirichlet(np.ones(12), size=3) * rng.uniform(0.2, 1.0, (3, 1))
+    mask = np.array([True, True, False])
+    got = losses.distortion(weights=jnp.asarray(w, jnp.float32), mid=jnp.asarray(mid, jnp.float32),
+                            width=jnp.asarray(width, jnp.float32), mask=jnp.asarray(mask))
+    want = np.mean([distortion_reference(w[r], mid[r], width[r]) for r in range(2)])
+    np.testing.assert_allclose(float(got), want, rtol=1e-4)
+    # the same weight on one interval (a surface) costs less than split over two 5 m apart
+    one = np.zeros((1, 12)); one[0, 3] = 0.8
+    two = np.zeros((1, 12)); two[0, 3] = two[0, 8] = 0.4
+    metres = np.arange(12, dtype=np.float64)[None]  # intervals 1 m apart: 3 and 8 are 5 m
+    cost = [float(losses.distortion(weights=jnp.asarray(x, jnp.float32),
+                                    mid=jnp.asarray(metres, jnp.float32),
+                                    width=jnp.full((1, 12), 0.1, jnp.float32),
+                                    mask=jnp.ones(1, bool))) for x in (one, two)]
+    assert cost[0] < 0.1 < 2 * 0.4 * 0.4 * 5 <= cost[1]

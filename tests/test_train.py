@@ -475,3 +475,16 @@ def test_train_keys_that_cannot_work_are_reported_before_any_stage(key, value, e
                 if "stage2_frozen" in p or "frames_gib" in p or "depth_ray_share" in p]
     problems = config_problems(make_config(**{"train.stage2_frozen": True, key: value}))
     assert any(expect in p for p in problems), problems
+
+
+def test_the_distortion_loss_is_computed_only_when_weighted(room):
+    """train.weights.distortion = 0 (the default) adds no term; > 0 adds a finite one."""
+    data, norm = room
+    dev = data.to_device(norm)
+    off = make_config()
+    on = make_config(**{"train.weights.distortion": 0.5})
+    _, m_off = step_mod.make_train_step(off, stage=1)(fresh_state(off), dev)
+    _, m_on = step_mod.make_train_step(on, stage=1)(fresh_state(on), dev)
+    assert "distortion" not in m_off
+    assert np.isfinite(float(m_on["distortion"])) and float(m_on["distortion"]) > 0
+    assert float(m_on["loss"]) > float(m_off["loss"])  # the same rays, one term more

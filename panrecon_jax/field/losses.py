@@ -55,6 +55,19 @@ def sdf_loss(*, sdf: jax.Array, b: jax.Array, mask: jax.Array, tau: float,
     return masked_mean(per, mask & near), masked_mean(per, mask & ~near)
 
 
+def distortion(*, weights: jax.Array, mid: jax.Array, width: jax.Array,
+               mask: jax.Array) -> jax.Array:
+    """mip-NeRF 360's distortion loss: a ray's weight spread along it (a floater in front of
+    its surface) costs the pairwise distance of the spread (ours, an outdoor option).
+
+    weights [R, S] rendering weights; mid, width [R, S] metres: each weight's interval centre
+    and length along the ray; mask [R]. Mean over the masked rays, metres.
+    """
+    gap = jnp.abs(mid[..., :, None] - mid[..., None, :])
+    pair = jnp.sum(weights[..., :, None] * weights[..., None, :] * gap, axis=(-2, -1))
+    return masked_mean(pair + jnp.sum(weights * weights * width, axis=-1) / 3.0, mask)
+
+
 def safe_norm(v: jax.Array) -> jax.Array:
     """|v| over the last axis with a finite gradient at v = 0 (double-where, optax safe_norm)."""
     sq = jnp.sum(v * v, axis=-1)

@@ -37,7 +37,7 @@ from panrecon_jax.field import losses
 from panrecon_jax.field.model import (FieldSpec, render_label_rays, render_rays,
                                       sdf_and_grad)
 from panrecon_jax.field.rays import metres_per_t
-from panrecon_jax.field.render import inv_s
+from panrecon_jax.field.render import interval_midpoints, inv_s
 from panrecon_jax.train import parallel
 from panrecon_jax.train.batcher import DeviceData, depth_rays, sample_batch
 from panrecon_jax.train.state import TrainState, make_optimizer
@@ -47,7 +47,7 @@ TRACES: collections.Counter = collections.Counter()  # traces of the step body, 
 LOOP_ONLY_KEYS = ("log_every", "ckpt_every", "ckpt_every_s", "debug_nan_at_step",
                   "device_frames_gib")
 LOSS_KEYS = ("depth", "sdf_near", "sdf_far", "eikonal", "color", "semantic", "instance",
-             "feature")
+             "feature", "distortion")
 
 
 def total_steps(config, stage: int) -> int:
@@ -214,6 +214,12 @@ def _loss_terms(params: dict, data: DeviceData, keys: jax.Array, spec: StepSpec,
         _, g = sdf_and_grad(params, x, spec.field)
         eik = 0.5 * (eik + losses.eikonal(grad=g, mask=jnp.ones_like(x[:, 0])))
     terms["eikonal"] = eik
+    if dict(spec.weights)["distortion"] > 0:  # off (0): the paper's losses, and no cost
+        metres = metres_per_t(rays)[:, None]
+        width = jnp.diff(out["t"], axis=-1, append=out["t"][:, -1:])
+        terms["distortion"] = losses.distortion(
+            weights=out["weights"], mid=interval_midpoints(out["t"]) * metres,
+            width=width * metres, mask=ones)
     if labels:
         terms.update(_label_terms(out, tgt, data, spec))
     return terms
