@@ -73,10 +73,7 @@ def coverage_by_class(pred_inst: np.ndarray, gt_inst: np.ndarray, gt_sem: np.nda
     pixels only are left out. cov: coverage(pred_inst, gt_inst) if already computed.
     """
     cov = coverage(pred_inst, gt_inst) if cov is None else cov
-    per: dict[int, list[float]] = {}
-    for cls, iou in class_ious(cov, gt_instance_classes(gt_inst, gt_sem)):
-        per.setdefault(cls, []).append(iou)
-    return {c: float(np.mean(v)) for c, v in sorted(per.items())}
+    return class_means(class_ious(cov, gt_instance_classes(gt_inst, gt_sem)))
 
 
 def gt_instance_classes(gt_inst: np.ndarray, gt_sem: np.ndarray) -> dict[int, int]:
@@ -99,3 +96,11 @@ def class_ious(cov: dict, classes_of: dict[int, int]) -> list[tuple[int, float]]
     return [(int(classes_of[gid]), float(iou))
             for gid, iou in zip(cov["gt_ids"].tolist(), cov["per_gt_iou"].tolist())
             if gid in classes_of]
+
+
+def class_means(pairs) -> dict[int, float]:
+    """{class id: mean IoU} of (class id, IoU) pairs (class_ious), sorted by class."""
+    per: dict[int, list[float]] = {}
+    for cls, iou in pairs:
+        per.setdefault(cls, []).append(iou)
+    return {c: float(np.mean(v)) for c, v in sorted(per.items())}

@@ -20,7 +20,8 @@ from typing import Sequence
 import numpy as np
 
 from panrecon_jax.data.classes import ClassRegistry
-from panrecon_jax.evaluation.instance import class_ious, coverage, gt_instance_classes
+from panrecon_jax.evaluation.instance import (class_ious, class_means, coverage,
+                                              gt_instance_classes)
 from panrecon_jax.evaluation.panoptic import panoptic_quality
 from panrecon_jax.evaluation.semantic import confusion, miou_macc
 from panrecon_jax.perception.label_prep import prepare_labels
@@ -56,13 +57,10 @@ def frame_quality(labels: Sequence[FrameLabels], gt_semantic: Sequence[np.ndarra
         raise ValueError("no frame has labelled ground truth in the prompt classes")
     miou, macc, pq = np.mean(per_frame, axis=0)
     pooled = miou_macc(total)
-    by_class: dict[int, list[float]] = {}
-    for cls, iou in covered:
-        by_class.setdefault(cls, []).append(iou)
     return dict(miou=float(miou), macc=float(macc), pq=float(pq), miou_pooled=pooled["miou"],
                 macc_pooled=pooled["macc"], frames=len(per_frame),
                 mcov=float(np.mean([iou for _, iou in covered])) if covered else float("nan"),
-                mcov_class={k: float(np.mean(v)) for k, v in sorted(by_class.items())})
+                mcov_class=class_means(covered))
 
 
 def simulated_quality(scene, config, preset: str) -> tuple[dict, list[FrameLabels], list]:
