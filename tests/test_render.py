@@ -231,6 +231,45 @@ def test_sky_shows_where_rays_pass_everything_and_only_there(smoke):
         dataclasses.replace(spec, background="stars")
 
 
+def _fit_sky(spec, dirs: np.ndarray, target: np.ndarray, steps: int) -> np.ndarray:
+    """The sky head of `spec` fitted by Adam to target colours [M, 3] at dirs [M, 3]."""
+    import optax
+    params = {"sky": model.init_field(jax.random.PRNGKey(0), spec)["sky"]}
+    opt = optax.adam(1e-2)
+    d, y = jnp.asarray(dirs, jnp.float32), jnp.asarray(target, jnp.float32)
+    loss = lambda p: jnp.mean((model.sky_color(p, d, spec) - y) ** 2)
+
+    @jax.jit
+    def step(p, s):
+        g = jax.grad(loss)(p)
+        u, s = opt.update(g, s)
+        return optax.apply_updates(p, u), s
+
+    state = opt.init(params)
+    for _ in range(steps):
+        params, state = step(params, state)
+    return np.asarray(model.sky_color(params, d, spec))
+
+
+def test_a_sky_with_hidden_layers_follows_a_sharp_horizon_the_linear_sky_cannot(smoke):
+    """A sky that brightens within a few degrees of the horizon, as real skies (and the
+    street's) do: the linear SH sky (sky_layers = 0, the old head) is too smooth there."""
+    spec = dataclasses.replace(model.FieldSpec.from_config(smoke.field), background="sky",
+                               dir_degree=4, sky_hidden=64, sky_layers=2)
+    linear = dataclasses.replace(spec, sky_layers=0)
+    assert linear.sky_dims() == (16, 3) and spec.sky_dims() == (16, 64, 64, 3)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    k = np.clip(d[:, 2] / 0.05, 0.0, 1.0)[:, None]  # haze at the horizon, blue 3 degrees up
+    target = np.array([0.85, 0.85, 0.8]) * (1 - k) + np.array([0.3, 0.5, 0.9]) * k
+    near = np.abs(d[:, 2]) < 0.1
+    err = {name: np.sqrt(np.mean((_fit_sky(s, d, target, 600) - target)[near] ** 2))
+           for name, s in (("mlp", spec), ("linear", linear))}
+    assert err["mlp"] < 0.5 * err["linear"], err
+    assert err["mlp"] < 0.05, err
+
+
 def test_render_image_pads_chunks_and_matches_render_rays(field):
     spec, params, run = field
     K = np.array([[20.0, 0, 8.5], [0, 20.0, 6.5], [0, 0, 1]])

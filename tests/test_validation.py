@@ -267,7 +267,9 @@ def test_an_unknown_name_lists_the_allowed_names(setup, key, value):
     ("pipeline.profile_steps", 0, "profile_steps must be >= 1"),
     ("field.grad_samples", -1, "field.grad_samples=-1: expected a count of samples"),
     ("export.trace_start_voxels", -2.0, "trace_start_voxels=-2.0: expected >= 0"),
-    ("export.trace_step_voxels", -0.5, "trace_step_voxels=-0.5: expected >= 0")])
+    ("export.trace_step_voxels", -0.5, "trace_step_voxels=-0.5: expected >= 0"),
+    ("field.sky_layers", -1, "config.field.sky_layers=-1, field.sky_hidden=64: expected"),
+    ("field.sky_hidden", 0, "field.sky_hidden=0: expected sky_layers >= 0")])
 def test_out_of_range_numbers_name_the_key(setup, key, value, expect):
     config = setup[2]
     group, name = key.split(".")

@@ -73,6 +73,8 @@ class FieldSpec:
     init_s0: float
     sphere_init_radius: float
     sphere_inside_out: bool
+    sky_hidden: int  # width of the sky head's hidden layers (background = "sky")
+    sky_layers: int  # hidden layers of the sky head; 0 = one linear layer of SH(view dir)
     semantic_feature_grad: float = 1.0
     background: str = "none"  # none | sky: rays that hit nothing take a learned colour of their direction
     label_samples: int = 0  # label heads at the top-k weighted samples of a ray (0 = all)
@@ -98,6 +100,7 @@ class FieldSpec:
                 max_instances=int(cfg.max_instances), init_s0=float(cfg.init_s0),
                 sphere_init_radius=float(cfg.sphere_init_radius),
                 sphere_inside_out=bool(cfg.sphere_inside_out),
+                sky_hidden=int(cfg.sky_hidden), sky_layers=int(cfg.sky_layers),
                 # no feature propagation: the class loss trains v end to end (no distillation)
                 semantic_feature_grad=(float(cfg.semantic_feature_grad)
                                        if bool(cfg.feature_propagation) else 1.0),
@@ -113,8 +116,12 @@ class FieldSpec:
                              f"got {self.background!r}")
 
     def sky_dims(self) -> tuple[int, ...]:
-        """SH(view dir) -> rgb logits: one linear layer, smooth over the sphere like a sky."""
-        return (self.dir_degree ** 2, 3)
+        """SH(view dir) -> sky_layers x sky_hidden (ReLU) -> rgb logits.
+
+        Hidden layers let the sky change fast across the horizon, as skies do; one linear
+        layer of SH is too smooth there, and the field filled the difference with floaters
+        seen against the horizon (docs/method.md)."""
+        return (self.dir_degree ** 2,) + (self.sky_hidden,) * self.sky_layers + (3,)
 
     def sdf_dims(self) -> tuple[int, ...]:
         return (3 + self.geometry.out_dim,) + (self.sdf_hidden,) * self.sdf_layers + \
