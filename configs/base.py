@@ -163,11 +163,12 @@ def get_config() -> ml_collections.ConfigDict:
     f.label_samples = 8  # label heads at each ray's 8 heaviest samples of 35, not all (ours: labels use detached weights)
     f.grad_samples = 16  # SDF gradient (normals, eikonal) and colour at each ray's 16 heaviest samples of 35 (0 = all; ours: room s0-2 same quality, stage-1 step -26%; 8 costs geometry, docs/method.md)
     f.background = "none"  # none | sky: a learned colour per direction for rays that hit nothing (outdoor) (ours)
-    # the sky head: SH(view dir) -> 2 x 64 ReLU -> rgb (ours; 0 layers = one linear layer, the
-    # old sky): the linear sky is too smooth across the horizon, and the field put floaters in
-    # front of it. Street seed 2, stage 1: Acc 22.5 -> 12.6 cm, Chamfer-L1 18.5 -> 13.1 cm
+    # the sky head: SH(view dir) -> sky_layers x sky_hidden ReLU -> rgb; 0 layers = one linear
+    # layer (ours). 2 x 64 removed the street's canopy of floaters (seeds 0-2: Chamfer-L1 14.5
+    # -> 11.3 cm) but painted upper facades as sky: mIoU 53.9 -> 52.0, PQ^s 43.2 -> 41.9,
+    # off-path PQ^s 20.0 -> 15.0 (docs/method.md), so the linear sky stays
     f.sky_hidden = 64
-    f.sky_layers = 2
+    f.sky_layers = 0
     f.sdf_init = "sphere"  # sphere | ground_plane (outdoor: the half-space above the road, data/ground.py) (ours)
     f.ground_plane = ()  # (n_x, n_y, n_z, height_m) world plane for ground_plane; () = estimated from depth
     f.sampling = ml_collections.ConfigDict()

@@ -309,11 +309,9 @@ def _print_summary(r: Run, metrics: dict, timings: dict, wall: float) -> None:
 # Keys whose value in runs made before the key existed differs from today's default: a stored
 # config without them ran the old way (test views were volume-rendered before eval.render;
 # stage 2 trained the geometry before train.stage2_frozen; renders marched at their [near,
-# far] step before export.trace_step_voxels; the sky was one linear layer before
-# field.sky_layers).
+# far] step before export.trace_step_voxels).
 OLD_RUN_VALUES = {"eval.render": "volume", "data.synthetic.sensor": "clean",
-                  "train.stage2_frozen": False, "export.trace_step_voxels": 0.0,
-                  "field.sky_layers": 0}
+                  "train.stage2_frozen": False, "export.trace_step_voxels": 0.0}
 
 
 def same_scene(workdir: str | Path, scene: Scene) -> bool | None:

@@ -145,8 +145,7 @@ def config_problems(config) -> list[str]:
         share = _value(config, key)
         if not 0.0 <= share < 1.0:
             out.append(f"config.{key}={share!r}: expected a share {what}")
-    if int(config.field.sky_layers) < 0 or (int(config.field.sky_layers) > 0
-                                             and int(config.field.sky_hidden) < 1):
+    if int(config.field.sky_layers) < 0 or int(config.field.sky_hidden) < 1:
         out.append(f"config.field.sky_layers={config.field.sky_layers!r}, "
                    f"field.sky_hidden={config.field.sky_hidden!r}: expected sky_layers >= 0 "
                    "(0 = one linear layer) and sky_hidden >= 1 units")

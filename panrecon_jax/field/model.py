@@ -116,11 +116,10 @@ class FieldSpec:
                              f"got {self.background!r}")
 
     def sky_dims(self) -> tuple[int, ...]:
-        """SH(view dir) -> sky_layers x sky_hidden (ReLU) -> rgb logits.
+        """SH(view dir) -> sky_layers x sky_hidden (ReLU) -> rgb logits; 0 layers = linear.
 
-        Hidden layers let the sky change fast across the horizon, as skies do; one linear
-        layer of SH is too smooth there, and the field filled the difference with floaters
-        seen against the horizon (docs/method.md)."""
+        Hidden layers let the sky change fast across the horizon, as skies do, but they can
+        also paint what lies above the LiDAR's reach as sky (docs/method.md)."""
         return (self.dir_degree ** 2,) + (self.sky_hidden,) * self.sky_layers + (3,)
 
     def sdf_dims(self) -> tuple[int, ...]:
