@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from hypothesis import given, strategies as st
 
@@ -233,7 +234,6 @@ def test_sky_shows_where_rays_pass_everything_and_only_there(smoke):
 
 def _fit_sky(spec, dirs: np.ndarray, target: np.ndarray, steps: int) -> np.ndarray:
     """The sky head of `spec` fitted by Adam to target colours [M, 3] at dirs [M, 3]."""
-    import optax
     params = {"sky": model.init_field(jax.random.PRNGKey(0), spec)["sky"]}
     opt = optax.adam(1e-2)
     d, y = jnp.asarray(dirs, jnp.float32), jnp.asarray(target, jnp.float32)
