@@ -61,10 +61,13 @@ def distortion(*, weights: jax.Array, mid: jax.Array, width: jax.Array,
     its surface) costs the pairwise distance of the spread (ours, an outdoor option).
 
     weights [R, S] rendering weights; mid, width [R, S] metres: each weight's interval centre
-    and length along the ray; mask [R]. Mean over the masked rays, metres.
+    (sorted along the ray) and length; mask [R]. Mean over the masked rays, metres. The
+    pairwise sum is taken in O(S) with running sums (mid sorted: |m_i - m_j| = m_i - m_j
+    for j < i) instead of an [R, S, S] array.
     """
-    gap = jnp.abs(mid[..., :, None] - mid[..., None, :])
-    pair = jnp.sum(weights[..., :, None] * weights[..., None, :] * gap, axis=(-2, -1))
+    w_before = jnp.cumsum(weights, axis=-1) - weights  # sum_{j<i} w_j
+    wm_before = jnp.cumsum(weights * mid, axis=-1) - weights * mid  # sum_{j<i} w_j m_j
+    pair = 2.0 * jnp.sum(weights * (mid * w_before - wm_before), axis=-1)
     return masked_mean(pair + jnp.sum(weights * weights * width, axis=-1) / 3.0, mask)
 
 
