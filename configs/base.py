@@ -315,6 +315,13 @@ def get_config() -> ml_collections.ConfigDict:
     # 3D class and instance of the nearest stage-1 vertex, the field's where it has no class
     # (ours: experiments/mesh_label_gap.py; per-frame baselines have no 3D labels: field)
     x.vertex_labels = "association"
+    # rendered views' labels (export and the eval's surface renders): association = the same rule
+    # at the surface each pixel hits (its nearest stage-1 vertex's 3D class and instance, the
+    # field's heads where the association has no class); field = the heads at the hit (the
+    # paper). Ours: association; seeds 0-2, same outputs up to the export, field -> association:
+    # street PQ^s 43.2 -> 46.3, mIoU 53.9 -> 54.8, mCov 29.4 -> 33.9; room 66.4 -> 66.8,
+    # 80.6 -> 82.4, 78.0 -> 80.2 (docs/method.md)
+    x.render_labels = "association"
     # rendered views (export, and the eval's scored views): a (class, instance) segment under this
     # share of a view's pixels is left unlabelled, 2D panoptic post-processing (ours; 0 = off;
     # room seeds 0-2: PQ^s 61.9 -> 66.7 at 0.001, mIoU and mCov unchanged; 0.0005-0.002 alike)

@@ -309,9 +309,11 @@ def _print_summary(r: Run, metrics: dict, timings: dict, wall: float) -> None:
 # Keys whose value in runs made before the key existed differs from today's default: a stored
 # config without them ran the old way (test views were volume-rendered before eval.render;
 # stage 2 trained the geometry before train.stage2_frozen; renders marched at their [near,
-# far] step before export.trace_step_voxels).
+# far] step before export.trace_step_voxels; renders took the heads' labels before
+# export.render_labels).
 OLD_RUN_VALUES = {"eval.render": "volume", "data.synthetic.sensor": "clean",
-                  "train.stage2_frozen": False, "export.trace_step_voxels": 0.0}
+                  "train.stage2_frozen": False, "export.trace_step_voxels": 0.0,
+                  "export.render_labels": "field"}
 
 
 def same_scene(workdir: str | Path, scene: Scene) -> bool | None:

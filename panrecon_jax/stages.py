@@ -363,6 +363,7 @@ def run_export(r) -> None:
     from panrecon_jax.geometry.views import surface_render_fn, vertex_labels
     from panrecon_jax.train import loop
 
+    point_labels = _association_point_labels(r)  # a bad key fails before any rendering
     params = loop.load_params(r.config, 2, r.path("stage2"))
     if _stage1_geometry(r, params) is not None:  # the same SDF: the same mesh, not re-extracted
         mesh = load_mesh_ply(r.path("stage1", "mesh.ply"))
@@ -382,7 +383,8 @@ def run_export(r) -> None:
              "width": test.width, "depth_range": _depth_range(test)}
     render_fn = surface_render_fn(params, r.norm, r.config.field, thing, instance_class=ic,
                                   min_segment_share=float(r.config.export.min_segment_share),
-                                  guide=_trace_guide(r, mesh.vertices, mesh.faces))
+                                  guide=_trace_guide(r, mesh.vertices, mesh.faces),
+                                  point_labels=point_labels)
     summary = write_exports(
         r.dir, r.classes, r.config.export,
         mesh={"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
@@ -413,12 +415,53 @@ def _mesh_labels(r, vertices: np.ndarray, lab: dict, thing: np.ndarray) -> dict:
         r.log("  per-frame association: no 3D labels, the mesh takes the field's")
         return lab
     from panrecon_jax.export.scannet import transfer_labels
+    from panrecon_jax.geometry.views import override_labels
 
     a = wd.load_npz(r.path("association", "vertices.npz"))
     cls, inst = transfer_labels(a["vertices"], vertices, a["vertex_class"], a["vertex_instance"])
-    sem = np.where(cls > 0, cls, lab["semantic"]).astype(np.int32)
-    ins = np.where(cls > 0, inst, lab["instance"])
+    sem, ins = override_labels(lab["semantic"], lab["instance"], cls, inst, thing)
     return {**lab, "semantic": sem, "instance": np.where(thing[sem], ins, 0).astype(np.int32)}
+
+
+def _render_labels_of(r) -> str:
+    """Where the scored views' labels come from: "association" (3D labels at the surface,
+    the heads where it has no class) or "field" (the heads; also every volume render and
+    the per-frame methods)."""
+    from panrecon_jax.association.associate import PER_FRAME_METHODS
+
+    if (str(r.config.eval.render) == "volume"
+            or str(r.config.association.method) in PER_FRAME_METHODS):
+        return "field"
+    return str(r.config.export.render_labels)
+
+
+def _association_point_labels(r):
+    """point_labels for surface_render_fn as config.export.render_labels: association -> the
+    association's 3D class and instance of the nearest stage-1 vertex of each world point
+    [N, 3] m (its labelled mesh, as _mesh_labels gives the export's vertices); None -> the
+    field's heads (also for the per-frame methods, which have no 3D labels)."""
+    from panrecon_jax.association.associate import PER_FRAME_METHODS
+    from panrecon_jax.validate import VERTEX_LABELS
+
+    how = str(r.config.export.render_labels)
+    if how not in VERTEX_LABELS:
+        raise ValueError(f"config.export.render_labels: expected one of {VERTEX_LABELS}, "
+                         f"got {how!r}")
+    if how == "field" or str(r.config.association.method) in PER_FRAME_METHODS:
+        return None
+    from scipy.spatial import cKDTree
+
+    a = wd.load_npz(r.path("association", "vertices.npz"))
+    tree = cKDTree(np.asarray(a["vertices"], np.float64))
+    cls, inst = np.asarray(a["vertex_class"]), np.asarray(a["vertex_instance"])
+
+    def point_labels(world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if len(world) == 0:
+            return cls[:0], inst[:0]
+        _, nearest = tree.query(np.asarray(world, np.float64))
+        return cls[nearest], inst[nearest]
+
+    return point_labels
 
 
 HEAD_INSTANCES = "instances.npz"  # export/: instances of the per-frame baselines' heads
@@ -522,7 +565,8 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
         if pred is None:  # export skipped, scaled, or files removed: trace the view here
             render_fn = render_fn or surface_render_fn(
                 params, r.norm, r.config.field, thing, instance_class=_instance_class(r),
-                guide=None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces))
+                guide=None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces),
+                point_labels=_association_point_labels(r))
             pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
         if "semantic" in pred:
             pred["semantic"], pred["instance"] = drop_small_segments(
@@ -603,6 +647,7 @@ def run_eval(r) -> None:
     mesh = trimesh.Trimesh(ply["vertices"], ply["faces"], process=False)
     method = str(r.config.association.method)
     metrics: dict = {"protocol": protocol, "render": str(r.config.eval.render),
+                     "render_labels": _render_labels_of(r),
                      # gt_boxes reads GT boxes: a reference, never a method's number
                      "association_method": method + (" (REFERENCE: GT boxes)"
                                                      if method == "gt_boxes" else "")}

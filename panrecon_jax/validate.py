@@ -60,6 +60,7 @@ def _choices() -> dict[str, Sequence[str]]:
         "association.method": METHODS, "association.clustering": CLUSTERINGS,
         "association.node_output": NODE_OUTPUTS,
         "association.hole_depth": HOLE_DEPTHS, "export.vertex_labels": VERTEX_LABELS,
+        "export.render_labels": VERTEX_LABELS,
         "eval.protocol": tuple(PROTOCOLS), "eval.render": EVAL_RENDERS,
         "pipeline.stop_after": ("", *STAGES),
     }

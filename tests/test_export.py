@@ -319,7 +319,7 @@ def test_report_has_numbers_tables_and_existing_figures(tmp_path):
                "per_class_iou": np.array([np.nan, 0.5]),
                "mesh": {"acc_m": 0.0123, "comp_m": 0.02, "chamfer_l1_m": 0.01614,
                         "fscore": 0.9, "miou": 0.5, "mcov": float("nan")},
-               "num_gt": 12}
+               "num_gt": 12, "render_labels": "association"}
     timings = {"perception": 3.0, "stage1": 300.0, "stage2": 97.0}
     path = report.write_report(tmp_path, metrics, timings, protocol="authors", figures=figs,
                                classes=CLASSES)
@@ -328,7 +328,8 @@ def test_report_has_numbers_tables_and_existing_figures(tmp_path):
     for needle in ("41.23", "75.00", "60.00", "65.00", "1.23", "2.00", "1.61", "90.00",
                    "| PQ^s | SQ | RQ | mIoU | mAcc | mCov | mWCov |", "Chamfer-L1 (cm)",
                    "F-score@5cm", "mesh mIoU", "IoU > 0.1", "chair (4)", "25.00",
-                   "| num_gt | 12 |", "5.0 min", "75.0"):
+                   "| num_gt | 12 |", "5.0 min", "75.0",
+                   "View labels: `association` (each pixel takes the association's 3D class"):
         assert needle in text, needle
     assert "n/a" in text  # NaN mesh mCov
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)

@@ -1,4 +1,5 @@
-"""export.vertex_labels (stages._mesh_labels) and the measurements of experiments/mesh_label_gap.py."""
+"""export.vertex_labels (stages._mesh_labels), export.render_labels (stages._association_point_labels)
+and the measurements of experiments/mesh_label_gap.py."""
 
 import types
 
@@ -10,7 +11,7 @@ from panrecon_jax.config import base_defaults
 from panrecon_jax.workdir import save_npz
 from tests.conftest import load_experiment
 
-THING = np.array([False, True, True])  # 1 wall (stuff), 2 chair (thing)
+THING = np.array([False, False, True])  # 1 wall (stuff), 2 chair (thing)
 
 
 def _run(tmp_path, how, method="graph"):
@@ -58,6 +59,34 @@ def test_per_frame_baselines_keep_the_field_labels_and_bad_values_name_the_key(t
         stages._mesh_labels(_run(tmp_path, "vertex"), VERTS, _field(), THING)
 
 
+def test_render_labels_association_labels_points_by_their_nearest_stage1_vertex(tmp_path):
+    _association(tmp_path)
+    r = _run(tmp_path, "field")
+    r.config.export.render_labels = "association"
+    point_labels = stages._association_point_labels(r)
+    cls, inst = point_labels(VERTS + [0, -0.02, 0.01])  # points near the stage-1 vertices
+    assert cls.tolist() == [2, 1, 0, 2] and inst.tolist() == [5, 0, 0, 5]
+    cls, inst = point_labels(np.zeros((0, 3)))
+    assert cls.shape == inst.shape == (0,)
+    r.config.export.render_labels = "field"
+    assert stages._association_point_labels(r) is None
+    per_frame = _run(tmp_path, "field", method="linear_assignment")
+    per_frame.config.export.render_labels = "association"
+    assert stages._association_point_labels(per_frame) is None  # no 3D labels: the heads'
+    r.config.export.render_labels = "mesh"
+    with pytest.raises(ValueError, match="config.export.render_labels"):
+        stages._association_point_labels(r)
+
+
+def test_override_labels_keeps_instances_on_thing_classes_only():
+    from panrecon_jax.geometry.views import override_labels
+
+    sem, ins = override_labels(np.array([1, 2, 2, 1]), np.array([0, 3, 3, 0]),
+                               np.array([0, 1, 2, 2]), np.array([9, 9, 5, 5]), THING)
+    assert sem.tolist() == [1, 1, 2, 2] and ins.tolist() == [0, 0, 5, 5]
+    assert sem.dtype == ins.dtype == np.int32
+
+
 def test_vertex_labels_is_validated_before_any_stage():
     from panrecon_jax.config import load_config
     from panrecon_jax.validate import config_problems
@@ -66,6 +95,9 @@ def test_vertex_labels_is_validated_before_any_stage():
     assert not [p for p in config_problems(config) if "vertex_labels" in p]
     config.export.vertex_labels = "vertex"
     problems = [p for p in config_problems(config) if "vertex_labels" in p]
+    assert problems and "association" in problems[0]
+    config.export.render_labels = "mesh"
+    problems = [p for p in config_problems(config) if "render_labels" in p]
     assert problems and "association" in problems[0]
 
 

@@ -228,6 +228,35 @@ def test_surface_renders_paint_the_sky_where_rays_miss():
     np.testing.assert_allclose(out["rgb"][miss], sky, atol=1e-6)
 
 
+def test_surface_renders_take_point_labels_where_they_have_a_class():
+    """export.render_labels = association: labels of the hit points (world metres) replace
+    the heads' wherever their class is not 0; elsewhere the render is the heads' own."""
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry.views import surface_render_fn
+
+    spec, norm, params, K, c2w, h, w = _ground_plane_view("none")
+    params = model.add_label_branches(jax.random.PRNGKey(2), params, spec, num_classes=2)
+    thing = np.array([False, False, True])  # 1 stuff, 2 thing
+    asked = []
+
+    def point_labels(world):  # class 2, instance 7 beyond x = 8 m; no class nearer
+        asked.append(world)
+        far = world[:, 0] > 8.0
+        return np.where(far, 2, 0), np.where(far, 7, 0)
+
+    plain = surface_render_fn(params, norm, spec, thing, chunk=64)(K, c2w, h, w)
+    out = surface_render_fn(params, norm, spec, thing, chunk=64,
+                            point_labels=point_labels)(K, c2w, h, w)
+    hit = out["depth"] > 0
+    far = hit & (out["depth"] > 8.0)  # the camera at x = 0 looks along +x: depth = x
+    assert far.any() and (hit & ~far).any()
+    assert (out["semantic"][far] == 2).all() and (out["instance"][far] == 7).all()
+    assert not (plain["instance"][far] == 7).all()  # the heads alone say otherwise
+    np.testing.assert_array_equal(out["semantic"][~far], plain["semantic"][~far])
+    np.testing.assert_array_equal(out["instance"][~far], plain["instance"][~far])
+    np.testing.assert_allclose(np.concatenate(asked)[:, 2], 0.0, atol=0.02)  # ground hits
+
+
 def test_a_mesh_guided_trace_finds_the_same_surface_from_just_in_front_of_it():
     """TraceGuide starts each ray margin_m before the mesh's raster depth: with the field's
     own surface as the mesh the hits and depths are the unguided ones; a mesh behind that

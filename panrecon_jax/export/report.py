@@ -231,6 +231,13 @@ def make_figures(workdir: str | os.PathLike, classes: ClassRegistry, *,
     return out
 
 
+RENDER_LABELS = {
+    "association": "each pixel takes the association's 3D class and instance of the surface it "
+                   "hits, the field's heads where the association has no class",
+    "field": "the field's heads at the surface (or composited along the ray)",
+}
+
+
 def write_report(workdir: str | os.PathLike, metrics: Mapping[str, Any],
                  timings: Mapping[str, Any], *, protocol: str,
                  figures: Mapping[str, str | os.PathLike] | None = None,
@@ -250,6 +257,9 @@ def write_report(workdir: str | os.PathLike, metrics: Mapping[str, Any],
     other = {k: v for k, v in other.items() if k.split("/")[-1] != "protocol"}
     lines = [f"# {title}", "", f"Protocol: `{protocol}`: "
              + PROTOCOLS.get(protocol, "not one of the protocols this package implements."), ""]
+    if metrics.get("render_labels"):  # which labels the scored views show (config.export)
+        lines += [f"View labels: `{metrics['render_labels']}` ("
+                  + RENDER_LABELS.get(str(metrics["render_labels"]), "?") + ").", ""]
     for heading, rows in SECTIONS:
         present = [(k, name) for k, name, _ in rows if k in known]
         if not present:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -453,16 +454,32 @@ class TraceGuide:
         return np.where(d > 0, np.maximum(d - self.margin_m, near_m), 0.0).astype(np.float32)
 
 
+def override_labels(sem: np.ndarray, ins: np.ndarray, cls: np.ndarray, inst: np.ndarray,
+                     thing_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(semantic, instance) int32 [N]: cls / inst [N] where cls > 0 (instance only on thing
+    classes), the heads' sem / ins [N] elsewhere."""
+    cls = np.asarray(cls, np.int64)
+    own = cls > 0
+    sem = np.where(own, cls, sem).astype(np.int32)
+    ins = np.where(own, np.where(thing_mask[cls], inst, 0), ins).astype(np.int32)
+    return sem, ins
+
+
 def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.ndarray, *,
                       near_m: float = 0.05, n_steps: int = 96, chunk: int = 8192,
                       instance_class: np.ndarray | None = None,
-                      min_segment_share: float = 0.0, guide: TraceGuide | None = None):
+                      min_segment_share: float = 0.0, guide: TraceGuide | None = None,
+                      point_labels: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+                      | None = None):
     """render_fn(K, c2w, H, W) for export: sphere-traced surface, heads queried at the hit.
 
     Depth is z-depth in metres (0 where no surface within the scene box); labels need a
     labelled field (stage 2), otherwise only rgb and depth are returned; segments below
     min_segment_share of the view are unlabelled (drop_small_segments). With a guide, each
     ray's march begins just in front of the mesh's raster depth instead of at the camera.
+    point_labels(world [N, 3] m) -> (class int [N], instance int [N]): labels of the hit
+    points from elsewhere (the association's 3D labels); they replace the heads' wherever
+    their class is not 0 (config.export.render_labels).
     """
     spec = FieldSpec.from_config(field_cfg)
     labels = model.has_labels(params)
@@ -488,6 +505,8 @@ def surface_render_fn(params: dict, norm: SceneNorm, field_cfg, thing_mask: np.n
         if labels:
             sem, ins = panoptic_from_probs(q["semantic_logits"], q["instance_logits"],
                                            thing_mask, instance_class=instance_class)
+            if point_labels is not None:
+                sem, ins = override_labels(sem, ins, *point_labels(world), thing_mask)
             s_img, i_img = np.zeros(n, np.int32), np.zeros(n, np.int32)
             s_img[hit], i_img[hit] = sem, ins
             out["semantic"], out["instance"] = drop_small_segments(
