@@ -64,6 +64,7 @@ def test_metrics_json_has_the_documented_keys(smoke_run):
                 "chamfer_l1_cm", "fscore_5cm", "mesh_miou", "mesh_mcov"):
         assert isinstance(saved[key], (int, float)) and np.isfinite(saved[key]), key
     assert saved["protocol"] == "panoptic_lifting"
+    assert saved["render_labels"] == "association"  # the views show the labelled mesh's labels
     for key in ("pq_s", "miou", "mcov", "offpath_pq_s", "offpath_miou", "offpath_mcov"):
         assert 0.0 <= saved[key] <= 100.0, key  # off-path views are scored separately
     timings = json.loads((workdir / "eval" / "timings.json").read_text())
