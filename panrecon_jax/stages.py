@@ -401,25 +401,14 @@ def _mesh_labels(r, vertices: np.ndarray, lab: dict, thing: np.ndarray) -> dict:
     nearest stage-1 vertex, the field's labels only where the association has no class
     (measured in experiments/mesh_label_gap.py); per-frame methods have no 3D labels.
     """
-    from panrecon_jax.validate import VERTEX_LABELS
-
-    how = str(r.config.export.vertex_labels)
-    if how not in VERTEX_LABELS:
-        raise ValueError(f"config.export.vertex_labels: expected one of {VERTEX_LABELS}, "
-                         f"got {how!r}")
-    from panrecon_jax.association.associate import PER_FRAME_METHODS
-
-    if how == "field":
-        return lab
-    if str(r.config.association.method) in PER_FRAME_METHODS:
-        r.log("  per-frame association: no 3D labels, the mesh takes the field's")
-        return lab
-    from panrecon_jax.export.scannet import transfer_labels
     from panrecon_jax.geometry.views import override_labels
 
-    a = wd.load_npz(r.path("association", "vertices.npz"))
-    cls, inst = transfer_labels(a["vertices"], vertices, a["vertex_class"], a["vertex_instance"])
-    sem, ins = override_labels(lab["semantic"], lab["instance"], cls, inst, thing)
+    label_points = _association_labeller(r, "vertex_labels")
+    if label_points is None:
+        if str(r.config.export.vertex_labels) != "field":
+            r.log("  per-frame association: no 3D labels, the mesh takes the field's")
+        return lab
+    sem, ins = override_labels(lab["semantic"], lab["instance"], *label_points(vertices), thing)
     return {**lab, "semantic": sem, "instance": np.where(thing[sem], ins, 0).astype(np.int32)}
 
 
@@ -436,17 +425,22 @@ def _render_labels_of(r) -> str:
 
 
 def _association_point_labels(r):
-    """point_labels for surface_render_fn as config.export.render_labels: association -> the
-    association's 3D class and instance of the nearest stage-1 vertex of each world point
-    [N, 3] m (its labelled mesh, as _mesh_labels gives the export's vertices); None -> the
-    field's heads (also for the per-frame methods, which have no 3D labels)."""
+    """point_labels for surface_render_fn as config.export.render_labels (see
+    _association_labeller)."""
+    return _association_labeller(r, "render_labels")
+
+
+def _association_labeller(r, key: str):
+    """config.export.<key> (vertex_labels or render_labels) as a labeller: association ->
+    f(points [N, 3] m) -> (class, 3D instance) of each point's nearest stage-1 vertex, from
+    association/vertices.npz; None -> the field's heads (field, and the per-frame methods,
+    which have no 3D labels)."""
     from panrecon_jax.association.associate import PER_FRAME_METHODS
     from panrecon_jax.validate import VERTEX_LABELS
 
-    how = str(r.config.export.render_labels)
+    how = str(r.config.export[key])
     if how not in VERTEX_LABELS:
-        raise ValueError(f"config.export.render_labels: expected one of {VERTEX_LABELS}, "
-                         f"got {how!r}")
+        raise ValueError(f"config.export.{key}: expected one of {VERTEX_LABELS}, got {how!r}")
     if how == "field" or str(r.config.association.method) in PER_FRAME_METHODS:
         return None
     from scipy.spatial import cKDTree
@@ -455,13 +449,13 @@ def _association_point_labels(r):
     tree = cKDTree(np.asarray(a["vertices"], np.float64))
     cls, inst = np.asarray(a["vertex_class"]), np.asarray(a["vertex_instance"])
 
-    def point_labels(world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if len(world) == 0:
+    def label_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if len(points) == 0:
             return cls[:0], inst[:0]
-        _, nearest = tree.query(np.asarray(world, np.float64))
+        _, nearest = tree.query(np.asarray(points, np.float64))
         return cls[nearest], inst[nearest]
 
-    return point_labels
+    return label_points
 
 
 HEAD_INSTANCES = "instances.npz"  # export/: instances of the per-frame baselines' heads
