@@ -617,6 +617,8 @@ def _view_scores(r, preds: list[dict], views, protocol: str) -> tuple[dict, tupl
     by_class = coverage_by_class(pred_ins, gt_ins, gt_sem, cov=cov)
     for c, v in by_class.items():  # the report's per-class table shows it beside PQ
         pq["per_class"].setdefault(int(c), {})["mcov"] = v
+    for c in np.flatnonzero(np.isfinite(sem["per_class_iou"])):  # the classes mIoU averages
+        pq["per_class"].setdefault(int(c), {})["iou"] = float(sem["per_class_iou"][c])
     scores = dict(pq_s=pq["pq"], sq=pq["sq"], rq=pq["rq"], miou=sem["miou"], macc=sem["macc"],
                   mcov=cov["mcov"], mwcov=cov["mwcov"], pq_th=pq["pq_th"], pq_st=pq["pq_st"],
                   per_class=pq["per_class"],

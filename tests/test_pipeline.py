@@ -71,6 +71,17 @@ def test_metrics_json_has_the_documented_keys(smoke_run):
     assert set(pipeline.STAGES) <= set(timings) and timings["total"] > 0
 
 
+def test_the_report_gives_each_class_its_iou_and_they_average_to_the_miou(smoke_run):
+    workdir, metrics = smoke_run[0], smoke_run[2]
+    per_class = json.loads((workdir / "eval" / "report_data.json").read_text())[
+        "metrics"]["per_class"]
+    ious = [v["iou"] for v in per_class.values() if "iou" in v]
+    assert ious and np.mean(ious) * 100 == pytest.approx(metrics["miou"], abs=1e-6)
+    table = (workdir / "eval" / "report.md").read_text().split("## Per class")[1]
+    header = next(line for line in table.splitlines() if line.startswith("| class"))
+    assert "| iou (%) |" in header
+
+
 def test_evaluate_reruns_eval_with_the_other_protocol(smoke_run):
     workdir = smoke_run[0]
     metrics = pipeline.evaluate(workdir, protocol="authors", log=lambda s: None)
