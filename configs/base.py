@@ -253,6 +253,9 @@ def get_config() -> ml_collections.ConfigDict:
     a.mask_cut_weight = 0.1  # + this x (share of frames whose masks cut a mesh edge) on the FH edge weights (ours; 0 = normals only, the paper; 0.03-0.5 all give room mCov 0.77-0.78)
     a.visibility_tol_m = 0.05  # ours
     a.overlap_threshold = 0.5  # U above which a node votes for the centre (ours)
+    # each thing mask also counts the unmasked pixels within this many mesh cells of it (at the
+    # pixel's depth) for the overlaps: a thin thing's mesh is wider than its mask (ours; 0 = off)
+    a.mask_band_cells = 0.0
     a.match_iou = 0.25  # 2D/3D IoU needed to associate (ours)
     a.clustering = "agglomerative"  # agglomerative (mask-level votes on node groups, ours) | components (the paper: connected components)
     a.min_instance_nodes = 1

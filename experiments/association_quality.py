@@ -79,6 +79,23 @@ def stage1_mesh(config, workdir: str):
     return load_mesh_ply(path)
 
 
+def hole_depth(config, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
+    """float32 [N, H, W] m where the sensor has holes, as the pipeline's association fills
+    them (a z-buffer raster of the mesh; None below render_fallback_min_holes), so a sparse
+    LiDAR street is scored as the pipeline runs it."""
+    from panrecon_jax.association import visibility
+
+    if np.mean(depth <= 0) < float(config.association.render_fallback_min_holes):
+        return None
+    if str(config.association.hole_depth) != "mesh":
+        raise ValueError("association_quality.py fills depth holes with the mesh raster only; "
+                         "run it with --set association.hole_depth=mesh")
+    cols, faces = visibility.columns(mesh.vertices), np.asarray(mesh.faces)
+    return np.stack([visibility.mesh_depth(cols, faces, scene.K[i], scene.c2w[i],
+                                           (scene.height, scene.width))
+                     for i in range(scene.num_frames)]).astype(np.float32)
+
+
 def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
              noise_mm: float = 2.0, overrides: dict | None = None,
              methods: tuple[str, ...] = ("graph", "tracking")) -> dict:
@@ -104,6 +121,7 @@ def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
     else:
         raise ValueError(f"--mesh must be gt or stage1, got {mesh_kind!r}")
     depth = np.asarray(scene.depth[:], np.float32)
+    rendered = hole_depth(config, scene, depth, mesh)
     raw_sem = np.stack([lab.semantic for lab in labels])
     protocol = str(config.eval.protocol)
     out = {"scene": config.name, "mesh": mesh_kind, "vertices": int(len(mesh.vertices)),
@@ -115,7 +133,8 @@ def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",
         cfg = config.association.copy_and_resolve_references()
         cfg.method = method
         t0 = time.perf_counter()
-        res = associate(mesh, scene.K, scene.c2w, depth, labels, registry, cfg)
+        res = associate(mesh, scene.K, scene.c2w, depth, labels, registry, cfg,
+                        rendered_depth=rendered)
         seconds = time.perf_counter() - t0
         m3 = mesh_label_metrics(mesh, res.vertex_class, res.vertex_instance, gt_mesh,
                                 num_classes=c, thing_mask=thing, protocol=protocol)

@@ -198,6 +198,10 @@ def config_problems(config) -> list[str]:
     if not 0.0 <= share <= 1.0:
         out.append(f"config.association.split_min_share={share!r}: expected a share of an "
                    "instance's vertices in [0, 1] (0 = keep disconnected parts together)")
+    band = config.association.mask_band_cells
+    if not 0.0 <= band <= 10.0:
+        out.append(f"config.association.mask_band_cells={band!r}: expected mesh cells in "
+                   "[0, 10] (0 = the masks as perception gives them)")
     if not int(config.association.up_facing_rounds) >= 1:
         out.append(f"config.association.up_facing_rounds={config.association.up_facing_rounds!r}"
                    ": expected >= 1 (association.up_facing_stuff='' turns the step off)")

@@ -7,10 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 import assoc_scenes as sc
-from panrecon_jax.association import associate, graph, matching
+from panrecon_jax.association import associate, graph, matching, visibility
 from panrecon_jax.config import load_config
+from panrecon_jax.perception.labels import FrameLabels
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -431,3 +433,49 @@ def test_agglomeration_does_not_chain_through_a_straddling_node():
     # mostly in A's masks (5 of 6 frames): it joins A, and B stays apart
     got = graph.agglomerate(votes(a_half + a_half[:2] + b_half[:1]), 5, **kw)
     assert got[0] == got[1] == got[2] and got[3] == got[4] and got[0] != got[3]
+
+
+def test_grow_masks_reaches_a_world_radius_at_each_pixels_depth():
+    ids = np.zeros((5, 12), np.int64)
+    ids[:, 2] = 1  # a one-pixel line at 10 m
+    ids[:, 9] = 2  # and one at 5 m
+    depth = np.full((5, 12), 10.0)
+    depth[:, 6:] = 5.0
+    depth[0] = 0.0  # no depth: never grown
+    out = visibility.grow_masks(ids, depth, radius_m=0.2, focal=10.0)  # 0.2 px at 10 m, 0.4 at 5
+    np.testing.assert_array_equal(out, ids)  # under a pixel: nothing grows
+    out = visibility.grow_masks(ids, depth, radius_m=2.0, focal=10.0)  # 2 px at 10 m, 4 at 5 m
+    np.testing.assert_array_equal(out[1], [1, 1, 1, 1, 1, 0, 2, 2, 2, 2, 2, 2])
+    np.testing.assert_array_equal(out[0], ids[0])
+    assert (out[ids > 0] == ids[ids > 0]).all()  # a mask's own pixels keep their id
+
+
+def test_a_post_whose_masks_are_narrower_than_its_mesh_is_one_instance_with_the_band(cfg):
+    """Masks eroded across a 10 cm post (half its pixels): its side faces overlap them too
+    little to vote, so it splits and loses vertices; one mesh cell of band makes it whole."""
+    parts = sc.box_parts([(0.0, 0.0, 0.4)], [(0.05, 0.05, 0.4)], [sc.BOX])
+    c2w = sc.orbit(12)
+    mesh, K, depth, sem, inst = sc.render(parts, c2w)
+    thin = []
+    for lab in sc.gt_labels(sem, inst, np.random.default_rng(0)):
+        inside = ndimage.binary_erosion(lab.instance > 0, np.ones((1, 3), bool))
+        thin.append(FrameLabels(np.where((lab.instance > 0) & ~inside, 0, lab.semantic),
+                                np.where(inside, lab.instance, 0), lab.instance_class,
+                                lab.instance_score))
+    seen = sc.seen_once(mesh, K, c2w, depth)
+    post = seen & (mesh.vertex_attributes["instance"] == 1)
+    floor = seen & (mesh.vertex_attributes["instance"] == 0)
+
+    def best_share(band):
+        c = cfg.copy_and_resolve_references()
+        c.mask_band_cells = band
+        res = associate(mesh, K, c2w, depth, thin, sc.CLASSES, c)
+        ids, count = np.unique(res.vertex_instance[post], return_counts=True)
+        count = np.where(ids > 0, count, 0)
+        assert (res.vertex_instance[floor] == 0).mean() > 0.99  # the band takes no floor
+        return count.max() / post.sum(), res.num_instances
+
+    share0, n0 = best_share(0.0)
+    share1, n1 = best_share(1.0)
+    assert n0 >= 2 and share0 < 0.5  # split, without the band
+    assert n1 == 1 and share1 > 0.85

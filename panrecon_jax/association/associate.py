@@ -192,7 +192,8 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     stats["time_superfaces_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     obs = graph.observe(segment, vertices, spacing, K, c2w, depth, labels, thing, tol=tol,
-                        stride=stride, rendered_depth=rendered_depth)
+                        stride=stride, rendered_depth=rendered_depth,
+                        mask_band_cells=float(config_assoc.mask_band_cells))
     stats["time_observe_s"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     votes = graph.vote(obs, overlap_threshold=float(config_assoc.overlap_threshold),

@@ -89,12 +89,16 @@ def thing_masks(labels: FrameLabels, thing: np.ndarray) -> np.ndarray:
 def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
             K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[FrameLabels],
             thing: np.ndarray, *, tol: float, stride: int = 1,
-            rendered_depth=None) -> Observations:
+            rendered_depth=None, mask_band_cells: float = 0.0) -> Observations:
     """Render the superfaces into every frame and count them against its masks and labels.
 
     segment: int [V] node of each vertex; vertices: float64 [V, 3] m; spacing: float [V] m;
     K [F, 3, 3]; c2w [F, 4, 4]; depth [F, H, W] m (array or lazy stack); thing: bool [C + 1].
+    mask_band_cells > 0: each thing mask also holds the unmasked pixels within that many mesh
+    cells (the median vertex spacing) of it, projected at the pixel's depth
+    (visibility.grow_masks): a thin thing's reconstruction is wider than its mask.
     """
+    cell = float(np.median(spacing)) if len(spacing) else 0.0
     segment = np.asarray(segment, np.int64)
     s = int(segment.max()) + 1 if segment.size else 0
     c1 = thing.shape[0]
@@ -128,7 +132,12 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
         scores.append(lab.instance_score[ids])
         cov = render >= 0
         node = render[cov]
-        mq = to_q[inst[cov]]
+        if mask_band_cells > 0:
+            grown = visibility.grow_masks(to_q[inst].reshape(d.shape), d,
+                                          mask_band_cells * cell, float(Ks[0, 0]))
+            mq = grown.reshape(-1)[cov]
+        else:
+            mq = to_q[inst[cov]]
         area = np.bincount(node, minlength=s)
         labelled = np.bincount(node, weights=(sem[cov] > 0) | (inst[cov] > 0), minlength=s)
         seen_nodes = np.flatnonzero(area)

@@ -211,3 +211,25 @@ def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m
           & (np.abs(d - zimg[near]) <= tol))
     out[ok] = out[near[ok]]
     return out.reshape(h, w)
+
+
+def grow_masks(mask_id: np.ndarray, depth: np.ndarray, radius_m: float,
+               focal: float) -> np.ndarray:
+    """int64 [H, W] mask ids grown over unmasked pixels by `radius_m` projected at each pixel.
+
+    mask_id: int [H, W], 0 = in no mask; depth: float [H, W] m (0 = none: never grown);
+    radius_m: world radius m (e.g. a mesh cell: how far a reconstruction's surface may lie
+    outside the object the mask outlines); focal: pixels. A pixel takes the id of the
+    nearest masked pixel within focal * radius_m / depth pixels.
+    """
+    mask_id = np.asarray(mask_id, np.int64)
+    empty = mask_id == 0
+    if radius_m <= 0 or empty.all() or not empty.any():
+        return mask_id
+    dist, (iy, ix) = ndimage.distance_transform_edt(empty, return_indices=True)
+    d = np.asarray(depth, np.float64)
+    reach = focal * radius_m / np.maximum(d, 1e-6)
+    grow = empty & (d > 0) & (dist <= reach)
+    out = mask_id.copy()
+    out[grow] = mask_id[iy[grow], ix[grow]]
+    return out
