@@ -256,6 +256,7 @@ def get_config() -> ml_collections.ConfigDict:
     # each thing mask also counts the unmasked pixels within this many mesh cells of it (at the
     # pixel's depth) for the overlaps: a thin thing's mesh is wider than its mask (ours; 0 = off)
     a.mask_band_cells = 0.0
+    a.mask_band_thin_only = True  # ... only masks too thin to reach overlap_threshold over a mesh one band wider (ours)
     a.match_iou = 0.25  # 2D/3D IoU needed to associate (ours)
     a.clustering = "agglomerative"  # agglomerative (mask-level votes on node groups, ours) | components (the paper: connected components)
     a.min_instance_nodes = 1

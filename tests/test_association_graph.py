@@ -450,6 +450,18 @@ def test_grow_masks_reaches_a_world_radius_at_each_pixels_depth():
     assert (out[ids > 0] == ids[ids > 0]).all()  # a mask's own pixels keep their id
 
 
+def test_grow_masks_thin_only_leaves_wide_masks_as_they_are():
+    ids = np.zeros((20, 30), np.int64)
+    ids[:, 3] = 1  # a line one pixel wide (inscribed half-width 1)
+    ids[4:16, 12:26] = 2  # a block 12 x 14 pixels (half-width 6)
+    depth = np.full(ids.shape, 10.0)
+    out = visibility.grow_masks(ids, depth, radius_m=2.0, focal=10.0, thin_ratio=1.0)  # 2 px
+    assert (out[:, 1:6] == 1).all() and (out[:, 0] == 0).all()
+    np.testing.assert_array_equal(out[:, 8:], ids[:, 8:])  # the block did not grow
+    grown = visibility.grow_masks(ids, depth, radius_m=2.0, focal=10.0)
+    assert (grown == 2).sum() > (ids == 2).sum()  # without the rule it does
+
+
 def test_a_post_whose_masks_are_narrower_than_its_mesh_is_one_instance_with_the_band(cfg):
     """Masks eroded across a 10 cm post (half its pixels): its side faces overlap them too
     little to vote, so it splits and loses vertices; one mesh cell of band makes it whole."""

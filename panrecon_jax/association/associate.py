@@ -108,6 +108,16 @@ def _finish(unit_instance, mask_instance, mask_frame, mask_local, mask_class, ma
     return inst, cls, associated, ignore
 
 
+def _band_thin_ratio(config_assoc) -> float | None:
+    """Masks thinner than this many band radii grow (mask_band_thin_only), else None: with
+    a mesh one band wider than the thing, its overlap U = w / (w + band) of a mask of
+    half-width w stays under overlap_threshold t exactly when w < band * t / (1 - t)."""
+    if not bool(config_assoc.mask_band_thin_only):
+        return None
+    t = min(float(config_assoc.overlap_threshold), 0.99)
+    return t / (1.0 - t)
+
+
 def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[FrameLabels],
               classes, config_assoc, *, rendered_depth=None,
               gt_boxes_of: np.ndarray | None = None) -> AssociationResult:
@@ -193,7 +203,8 @@ def associate(mesh, K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[Fram
     t1 = time.perf_counter()
     obs = graph.observe(segment, vertices, spacing, K, c2w, depth, labels, thing, tol=tol,
                         stride=stride, rendered_depth=rendered_depth,
-                        mask_band_cells=float(config_assoc.mask_band_cells))
+                        mask_band_cells=float(config_assoc.mask_band_cells),
+                        band_thin_ratio=_band_thin_ratio(config_assoc))
     stats["time_observe_s"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     votes = graph.vote(obs, overlap_threshold=float(config_assoc.overlap_threshold),

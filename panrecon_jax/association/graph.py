@@ -89,14 +89,16 @@ def thing_masks(labels: FrameLabels, thing: np.ndarray) -> np.ndarray:
 def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
             K: np.ndarray, c2w: np.ndarray, depth, labels: Sequence[FrameLabels],
             thing: np.ndarray, *, tol: float, stride: int = 1,
-            rendered_depth=None, mask_band_cells: float = 0.0) -> Observations:
+            rendered_depth=None, mask_band_cells: float = 0.0,
+            band_thin_ratio: float | None = None) -> Observations:
     """Render the superfaces into every frame and count them against its masks and labels.
 
     segment: int [V] node of each vertex; vertices: float64 [V, 3] m; spacing: float [V] m;
     K [F, 3, 3]; c2w [F, 4, 4]; depth [F, H, W] m (array or lazy stack); thing: bool [C + 1].
     mask_band_cells > 0: each thing mask also holds the unmasked pixels within that many mesh
     cells (the median vertex spacing) of it, projected at the pixel's depth
-    (visibility.grow_masks): a thin thing's reconstruction is wider than its mask.
+    (visibility.grow_masks): a thin thing's reconstruction is wider than its mask;
+    band_thin_ratio: only masks thinner than that many band radii grow (None: all).
     """
     cell = float(np.median(spacing)) if len(spacing) else 0.0
     segment = np.asarray(segment, np.int64)
@@ -134,7 +136,8 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
         node = render[cov]
         if mask_band_cells > 0:
             grown = visibility.grow_masks(to_q[inst].reshape(d.shape), d,
-                                          mask_band_cells * cell, float(Ks[0, 0]))
+                                          mask_band_cells * cell, float(Ks[0, 0]),
+                                          thin_ratio=band_thin_ratio)
             mq = grown.reshape(-1)[cov]
         else:
             mq = to_q[inst[cov]]

@@ -213,23 +213,37 @@ def coverage_render(labels: np.ndarray, pix: np.ndarray, z: np.ndarray, radius_m
     return out.reshape(h, w)
 
 
-def grow_masks(mask_id: np.ndarray, depth: np.ndarray, radius_m: float,
-               focal: float) -> np.ndarray:
+def grow_masks(mask_id: np.ndarray, depth: np.ndarray, radius_m: float, focal: float, *,
+               thin_ratio: float | None = None) -> np.ndarray:
     """int64 [H, W] mask ids grown over unmasked pixels by `radius_m` projected at each pixel.
 
     mask_id: int [H, W], 0 = in no mask; depth: float [H, W] m (0 = none: never grown);
     radius_m: world radius m (e.g. a mesh cell: how far a reconstruction's surface may lie
     outside the object the mask outlines); focal: pixels. A pixel takes the id of the
-    nearest masked pixel within focal * radius_m / depth pixels.
+    nearest masked pixel within focal * radius_m / depth pixels. thin_ratio: grow only the
+    masks whose inscribed half-width is under thin_ratio times that reach at their median
+    depth (a wide mask's overlaps barely change; growing it would only reach its neighbours).
     """
     mask_id = np.asarray(mask_id, np.int64)
     empty = mask_id == 0
     if radius_m <= 0 or empty.all() or not empty.any():
         return mask_id
-    dist, (iy, ix) = ndimage.distance_transform_edt(empty, return_indices=True)
     d = np.asarray(depth, np.float64)
+    source = mask_id
+    if thin_ratio is not None:
+        source = mask_id.copy()
+        for k in np.unique(mask_id[~empty]):
+            inside = mask_id == k
+            z = d[inside & (d > 0)]
+            if z.size == 0:
+                continue
+            half_width = ndimage.distance_transform_edt(inside).max()
+            if half_width >= thin_ratio * focal * radius_m / float(np.median(z)):
+                source[inside] = -1  # kept, but grows nowhere
+    dist, (iy, ix) = ndimage.distance_transform_edt(empty, return_indices=True)
     reach = focal * radius_m / np.maximum(d, 1e-6)
     grow = empty & (d > 0) & (dist <= reach)
+    grow &= source[iy, ix] > 0
     out = mask_id.copy()
     out[grow] = mask_id[iy[grow], ix[grow]]
     return out
