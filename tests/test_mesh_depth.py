@@ -130,3 +130,30 @@ def test_hole_depth_is_validated():
     config.association.hole_depth = "raster"
     problems = [p for p in config_problems(config) if "hole_depth" in p]
     assert problems and "field" in problems[0]
+
+
+def test_association_quality_fills_sparse_depth_as_the_pipeline_does():
+    """experiments/association_quality.py scores the association with the pipeline's hole
+    depth (the mesh raster), so a LiDAR street is not scored with most pixels uncovered."""
+    import types
+
+    import trimesh
+
+    from conftest import load_experiment
+
+    aq = load_experiment("association_quality")
+    config = load_config("configs/smoke.py")
+    mesh = trimesh.Trimesh([[-5, -5, 4.0], [5, -5, 4.0], [0, 5, 4.0]], [[0, 1, 2]])
+    scene = types.SimpleNamespace(K=K[None], c2w=C2W[None], height=H, width=W, num_frames=1)
+    dense = np.full((1, H, W), 4.0, np.float32)
+    assert aq.hole_depth(config, scene, dense, mesh) is None  # no holes: nothing to fill
+    sparse = dense.copy()
+    sparse[:, ::2] = 0.0
+    filled = aq.hole_depth(config, scene, sparse, mesh)
+    expect = visibility.mesh_depth(visibility.columns(mesh.vertices), np.asarray(mesh.faces),
+                                   K, C2W, (H, W))
+    assert filled.shape == (1, H, W) and (expect > 0).mean() > 0.5
+    np.testing.assert_allclose(filled[0], expect, atol=1e-5)
+    config.association.hole_depth = "field"
+    with pytest.raises(ValueError, match="hole_depth=mesh"):
+        aq.hole_depth(config, scene, sparse, mesh)
