@@ -139,7 +139,7 @@ def test_association_quality_fills_sparse_depth_as_the_pipeline_does():
 
     import trimesh
 
-    from conftest import load_experiment
+    from tests.conftest import load_experiment
 
     aq = load_experiment("association_quality")
     config = load_config("configs/smoke.py")
