@@ -254,9 +254,10 @@ def get_config() -> ml_collections.ConfigDict:
     a.visibility_tol_m = 0.05  # ours
     a.overlap_threshold = 0.5  # U above which a node votes for the centre (ours)
     # each thing mask also counts the unmasked pixels within this many mesh cells of it (at the
-    # pixel's depth) for the overlaps: a thin thing's mesh is wider than its mask (ours; 0 = off)
-    a.mask_band_cells = 0.0
-    a.mask_band_thin_only = True  # ... only masks too thin to reach overlap_threshold over a mesh one band wider (ours)
+    # pixel's depth) for the overlaps: a thin thing's mesh is wider than its mask (ours; 0 = off;
+    # street seeds 0-2: mIoU 54.8 -> 55.9, mesh mCov 37.8 -> 41.7; room PQ^s 66.8 -> 67.3; docs/method.md)
+    a.mask_band_cells = 1.0
+    a.mask_band_thin_only = True  # ... only masks too thin to reach overlap_threshold over a mesh one band wider (ours; False on the street: car mCov 64.1 -> 59.5)
     a.match_iou = 0.25  # 2D/3D IoU needed to associate (ours)
     a.clustering = "agglomerative"  # agglomerative (mask-level votes on node groups, ours) | components (the paper: connected components)
     a.min_instance_nodes = 1

@@ -313,7 +313,7 @@ def _print_summary(r: Run, metrics: dict, timings: dict, wall: float) -> None:
 # export.render_labels).
 OLD_RUN_VALUES = {"eval.render": "volume", "data.synthetic.sensor": "clean",
                   "train.stage2_frozen": False, "export.trace_step_voxels": 0.0,
-                  "export.render_labels": "field"}
+                  "export.render_labels": "field", "association.mask_band_cells": 0.0}
 
 
 def same_scene(workdir: str | Path, scene: Scene) -> bool | None:
