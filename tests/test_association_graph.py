@@ -462,6 +462,30 @@ def test_grow_masks_thin_only_leaves_wide_masks_as_they_are():
     assert (grown == 2).sum() > (ids == 2).sum()  # without the rule it does
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_grow_masks_thin_rule_follows_its_definition_on_random_layouts(seed):
+    """The per-box widths equal the definition: a mask grows iff the largest distance of its
+    pixels to a pixel outside it (other masks included, the image's edge not) is under
+    thin_ratio times its reach at its median depth."""
+    rng = np.random.default_rng(seed)
+    ids = np.zeros((40, 50), np.int64)
+    for k in range(1, 6):
+        y, x = rng.integers(0, 36), rng.integers(0, 46)
+        ids[y:y + rng.integers(1, 15), x:x + rng.integers(1, 10)] = k
+    depth = rng.uniform(2.0, 10.0, ids.shape)
+    out = visibility.grow_masks(ids, depth, 0.2, 50.0, thin_ratio=1.0)
+    grows = ids.copy()
+    for k in np.unique(ids[ids > 0]):
+        inside = ids == k
+        if ndimage.distance_transform_edt(inside).max() >= 10.0 / np.median(depth[inside]):
+            grows[inside] = -1
+    dist, (iy, ix) = ndimage.distance_transform_edt(ids == 0, return_indices=True)
+    reach = (ids == 0) & (dist <= 10.0 / depth) & (grows[iy, ix] > 0)
+    want = ids.copy()
+    want[reach] = ids[iy[reach], ix[reach]]
+    np.testing.assert_array_equal(out, want)
+
+
 def test_a_post_whose_masks_are_narrower_than_its_mesh_is_one_instance_with_the_band(cfg):
     """Masks eroded across a 10 cm post (half its pixels): its side faces overlap them too
     little to vote, so it splits and loses vertices; one mesh cell of band makes it whole."""

@@ -232,14 +232,18 @@ def grow_masks(mask_id: np.ndarray, depth: np.ndarray, radius_m: float, focal: f
     source = mask_id
     if thin_ratio is not None:
         source = mask_id.copy()
-        for k in np.unique(mask_id[~empty]):
-            inside = mask_id == k
-            z = d[inside & (d > 0)]
+        for k, box in enumerate(ndimage.find_objects(np.maximum(mask_id, 0)), start=1):
+            if box is None:
+                continue
+            inside = mask_id[box] == k
+            z = d[box][inside & (d[box] > 0)]
             if z.size == 0:
                 continue
-            half_width = ndimage.distance_transform_edt(inside).max()
+            # zeros around the box where the image goes on (the image's edge is no boundary)
+            pad = [(int(b.start > 0), int(b.stop < n)) for b, n in zip(box, mask_id.shape)]
+            half_width = ndimage.distance_transform_edt(np.pad(inside, pad)).max()
             if half_width >= thin_ratio * focal * radius_m / float(np.median(z)):
-                source[inside] = -1  # kept, but grows nowhere
+                source[box][inside] = -1  # kept, but grows nowhere
     dist, (iy, ix) = ndimage.distance_transform_edt(empty, return_indices=True)
     reach = focal * radius_m / np.maximum(d, 1e-6)
     grow = empty & (d > 0) & (dist <= reach)
