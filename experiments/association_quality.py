@@ -90,10 +90,9 @@ def hole_depth(config, scene, depth: np.ndarray, mesh) -> np.ndarray | None:
     if str(config.association.hole_depth) != "mesh":
         raise ValueError("association_quality.py fills depth holes with the mesh raster only; "
                          "run it with --set association.hole_depth=mesh")
-    cols, faces = visibility.columns(mesh.vertices), np.asarray(mesh.faces)
-    return np.stack([visibility.mesh_depth(cols, faces, scene.K[i], scene.c2w[i],
-                                           (scene.height, scene.width))
-                     for i in range(scene.num_frames)]).astype(np.float32)
+    frame_depth = visibility.mesh_depth_frames(mesh, scene.K, scene.c2w,
+                                               (scene.height, scene.width))
+    return np.stack([frame_depth(i) for i in range(scene.num_frames)]).astype(np.float32)
 
 
 def evaluate(config_path: str, *, mesh_kind: str = "gt", workdir: str = "",

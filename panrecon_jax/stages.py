@@ -292,9 +292,8 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
         from panrecon_jax.association import visibility
 
         r.log(f"  {holes:.1%} of depth pixels are holes: a z-buffer raster of the stage-1 mesh")
-        cols, faces = visibility.columns(mesh.vertices), np.asarray(mesh.faces)
-        frame_depth = lambda i: visibility.mesh_depth(  # noqa: E731
-            cols, faces, scene.K[i], scene.c2w[i], (scene.height, scene.width))
+        frame_depth = visibility.mesh_depth_frames(mesh, scene.K, scene.c2w,
+                                                   (scene.height, scene.width))
     else:
         frame_depth = _traced_hole_depth(r, scene, depth, holes)
     bar = tqdm(total=scene.num_frames, desc="hole depth", leave=False)

@@ -134,13 +134,12 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
         scores.append(lab.instance_score[ids])
         cov = render >= 0
         node = render[cov]
+        mask_of_px = to_q[inst]  # 1 + local mask index of each pixel (0 = no mask)
         if mask_band_cells > 0:
-            grown = visibility.grow_masks(to_q[inst].reshape(d.shape), d,
-                                          mask_band_cells * cell, float(Ks[0, 0]),
-                                          thin_ratio=band_thin_ratio)
-            mq = grown.reshape(-1)[cov]
-        else:
-            mq = to_q[inst[cov]]
+            mask_of_px = visibility.grow_masks(
+                mask_of_px.reshape(d.shape), d, mask_band_cells * cell, float(Ks[0, 0]),
+                thin_ratio=band_thin_ratio).reshape(-1)
+        mq = mask_of_px[cov]
         area = np.bincount(node, minlength=s)
         labelled = np.bincount(node, weights=(sem[cov] > 0) | (inst[cov] > 0), minlength=s)
         seen_nodes = np.flatnonzero(area)

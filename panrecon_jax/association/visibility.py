@@ -113,6 +113,13 @@ def _faces_in_view(faces: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarra
     return faces[spans(lo_u, hi_u) & spans(lo_v, hi_v) & ~too_near].astype(np.int64)
 
 
+def mesh_depth_frames(mesh, K: np.ndarray, c2w: np.ndarray, shape: tuple[int, int]):
+    """frame index i -> `mesh_depth` of `mesh` in frame i (K [N, 3, 3], c2w [N, 4, 4]): the
+    hole depth of config.association.hole_depth='mesh', one frame at a time."""
+    cols, faces = columns(mesh.vertices), np.asarray(mesh.faces)
+    return lambda i: mesh_depth(cols, faces, K[i], c2w[i], shape)
+
+
 def mesh_depth(vertices, faces: np.ndarray, K: np.ndarray, c2w: np.ndarray,
                shape: tuple[int, int], *, near_m: float = 0.05,
                chunk: int = 1 << 21) -> np.ndarray:
