@@ -4,7 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from panrecon_jax.geometry.surface import trace_surface
+from panrecon_jax.geometry.surface import (bracket_of, march, march_init, regula_falsi,
+                                           trace_surface)
 
 RADIUS = 0.5
 
@@ -124,6 +125,31 @@ def test_jitted_trace_compiles_once_for_new_ray_values():
     n = len(traces)
     f(*_rays(rng, 32))
     assert n > 0 and len(traces) == n
+
+
+def test_regula_falsi_in_rounds_on_the_rays_not_done_equals_one_loop():
+    """Rounds of one iteration, each on the rays still not done (views.trace_rays refines
+    so), give every ray the t and the state one loop over all rays gives it."""
+    o, d = _rays(np.random.default_rng(6), 200)
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    far = jnp.full(len(o), 10.0)
+    state = march(sphere, o, d, march_init(sphere, o, d, jnp.zeros(len(o))), far,
+                  jnp.full(len(o), 0.15), n_steps=80)
+    whole = regula_falsi(sphere, o, d, bracket_of(state, far), tol=1e-7, max_iter=40)
+    br = jax.tree.map(np.array, bracket_of(state, far))
+    left = []
+    for _ in range(40):
+        active = np.flatnonzero(~br.done)
+        left.append(len(active))
+        if not len(active):
+            break
+        sub = regula_falsi(sphere, o[active], d[active],
+                           jax.tree.map(lambda a: a[active], br), tol=1e-7, max_iter=1)
+        for name in ("a", "fa", "b", "fb", "t", "done"):
+            getattr(br, name)[active] = np.asarray(getattr(sub, name))
+    assert left[0] > 100 and len(set(left)) > 3  # rays converge after different counts
+    for name in ("a", "fa", "b", "fb", "t", "done"):
+        np.testing.assert_array_equal(getattr(br, name), np.asarray(getattr(whole, name)))
 
 
 def test_compacted_rounds_trace_the_same_surface_as_one_march():

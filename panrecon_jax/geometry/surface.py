@@ -85,6 +85,63 @@ def march(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
     return state
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Bracket:
+    """Per-ray regula-falsi state, float32 / bool [R]: the root lies in [a, b] (any order)."""
+
+    a: jax.Array
+    fa: jax.Array  # SDF at a (Illinois: halved each time a is kept)
+    b: jax.Array  # the latest estimate's end
+    fb: jax.Array
+    t: jax.Array  # the latest estimate
+    done: jax.Array  # converged, exact, or never bracketed
+
+
+def bracket_of(state: MarchState, far: jax.Array) -> Bracket:
+    """The march's brackets as regula-falsi state; rays without one are done (miss at far)."""
+    found = state.found
+    a, b = jnp.where(found, state.lo, far), jnp.where(found, state.hi, far)
+    fa, fb = state.s_lo, state.s_hi
+    exact = found & ((fa == 0) | (fb == 0))
+    t0 = jnp.where(fa == 0, a, b)  # exact zeros, and the start of every other ray
+    return Bracket(a=a, fa=fa, b=b, fb=fb, t=t0, done=~found | exact)
+
+
+def regula_falsi(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, br: Bracket, *,
+                 tol: float, max_iter: int) -> Bracket:
+    """Up to max_iter Illinois regula-falsi iterations on the rays not done, resumable.
+
+    Stops early once every ray is done. Each ray's iterations depend on its own state only,
+    so k iterations and then m more equal k + m, and a caller may drop the done rays between
+    calls (views.py does: most rays converge in 2-4, a chunk's slowest may take 11).
+    """
+    def estimate(a, fa, b, fb):
+        denom = fb - fa
+        c = (a * fb - b * fa) / jnp.where(denom != 0, denom, 1.0)
+        c = jnp.where((denom != 0) & jnp.isfinite(c), c, 0.5 * (a + b))
+        return jnp.clip(c, jnp.minimum(a, b), jnp.maximum(a, b))
+
+    def cond(carry):
+        i, br = carry
+        return (i < max_iter) & ~jnp.all(br.done)
+
+    def body(carry):
+        i, br = carry
+        c = estimate(br.a, br.fa, br.b, br.fb)
+        fc = _sdf_along(sdf_fn, origins, dirs, c)
+        flip = jnp.sign(fc) != jnp.sign(br.fb)  # the root lies between b and c: a takes b
+        a_new = jnp.where(flip, br.b, br.a)
+        fa_new = jnp.where(flip, br.fb, 0.5 * br.fa)  # Illinois: halve a kept end's value
+        now = ((jnp.abs(c - br.t) < tol) & (jnp.abs(fc) < tol)) | (fc == 0) | \
+            (jnp.abs(c - a_new) < tol)  # the new bracket [a_new, c] is narrower than tol
+        keep = lambda new, old: jnp.where(br.done, old, new)  # noqa: E731
+        return i + 1, Bracket(a=keep(a_new, br.a), fa=keep(fa_new, br.fa), b=keep(c, br.b),
+                              fb=keep(fc, br.fb), t=keep(c, br.t), done=br.done | now)
+
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), br))[1]
+
+
 def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState,
            far: jax.Array, *, tol: float = 1e-5, max_iter: int = 40) -> SurfaceHits:
     """Each bracketed ray's zero by Illinois regula falsi; unbracketed rays miss at far.
@@ -95,40 +152,10 @@ def refine(sdf_fn: SdfFn, origins: jax.Array, dirs: jax.Array, state: MarchState
     inside the ray's bracket (the midpoint where the secant is not finite, e.g. a NaN SDF).
     A lax.while_loop: t is not reverse-differentiable (no caller differentiates it).
     """
-    found = state.found
-    a, b = jnp.where(found, state.lo, far), jnp.where(found, state.hi, far)
-    fa, fb = state.s_lo, state.s_hi
-    exact = found & ((fa == 0) | (fb == 0))
-    t0 = jnp.where(fa == 0, a, b)  # exact zeros, and the start of every other ray
-    done0 = ~found | exact
-
-    def estimate(a, fa, b, fb):
-        denom = fb - fa
-        c = (a * fb - b * fa) / jnp.where(denom != 0, denom, 1.0)
-        c = jnp.where((denom != 0) & jnp.isfinite(c), c, 0.5 * (a + b))
-        return jnp.clip(c, jnp.minimum(a, b), jnp.maximum(a, b))
-
-    def cond(carry):
-        i, _, _, _, _, _, done = carry
-        return (i < max_iter) & ~jnp.all(done)
-
-    def body(carry):
-        i, a, fa, b, fb, t, done = carry
-        c = estimate(a, fa, b, fb)
-        fc = _sdf_along(sdf_fn, origins, dirs, c)
-        flip = jnp.sign(fc) != jnp.sign(fb)  # the root lies between b and c: a takes b
-        a_new = jnp.where(flip, b, a)
-        fa_new = jnp.where(flip, fb, 0.5 * fa)  # Illinois: halve a kept end's value
-        now = ((jnp.abs(c - t) < tol) & (jnp.abs(fc) < tol)) | (fc == 0) | \
-            (jnp.abs(c - a_new) < tol)  # the new bracket [a_new, c] is narrower than tol
-        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
-        return (i + 1, keep(a_new, a), keep(fa_new, fa), keep(c, b), keep(fc, fb),
-                keep(c, t), done | now)
-
-    carry = (jnp.int32(0), a, fa, b, fb, t0, done0)
-    t = jax.lax.while_loop(cond, body, carry)[5]
-    t = jnp.where(found, t, far)
-    return SurfaceHits(t=t, hit=found, points=origins + t[:, None] * dirs)
+    br = regula_falsi(sdf_fn, origins, dirs, bracket_of(state, far), tol=tol,
+                      max_iter=max_iter)
+    t = jnp.where(state.found, br.t, far)
+    return SurfaceHits(t=t, hit=state.found, points=origins + t[:, None] * dirs)
 
 
 def default_min_step(near, far, n_steps: int):

@@ -25,8 +25,8 @@ from panrecon_jax.field import model
 from panrecon_jax.field.model import FieldSpec
 from panrecon_jax.field.rays import box_exit
 from panrecon_jax.geometry.grid import GridSpec, evaluate_grid
-from panrecon_jax.geometry.surface import (SurfaceHits, default_min_step, march, march_init,
-                                           refine)
+from panrecon_jax.geometry.surface import (SurfaceHits, bracket_of, default_min_step, march,
+                                           march_init, regula_falsi)
 
 
 def panoptic_from_probs(semantic: np.ndarray, instance: np.ndarray | None,
@@ -140,17 +140,27 @@ def label_images(params: dict, K: np.ndarray, c2w: np.ndarray, height: int, widt
     return res
 
 
+# regula falsi in rounds of this many iterations, the rays done dropped between rounds: most
+# converge in 2-4, a chunk's slowest ray in up to 11 (room, docs/method.md), and one round
+# for the whole chunk ran all its rays that long; at most REFINE_MAX_ITER in all
+REFINE_ROUND = 4
+REFINE_MAX_ITER = 40
+
+
 @functools.lru_cache(maxsize=8)
 def _trace_fns(spec: FieldSpec, round_steps: int, tol: float):
-    """Jitted (init, march round_steps, refine) of the field's SDF; params are arguments."""
+    """Jitted (init, march round_steps, bracket, refine round) of the field's SDF; params
+    are arguments."""
     def sdf_of(params):
         return lambda x: model.sdf(params, x, spec)
 
     init = jax.jit(lambda params, o, d, near: march_init(sdf_of(params), o, d, near))
     step = jax.jit(lambda params, o, d, st, far, min_step: march(
         sdf_of(params), o, d, st, far, min_step, n_steps=round_steps))
-    fin = jax.jit(lambda params, o, d, st, far: refine(sdf_of(params), o, d, st, far, tol=tol))
-    return init, step, fin
+    bracket = jax.jit(bracket_of)
+    fin = jax.jit(lambda params, o, d, br: regula_falsi(sdf_of(params), o, d, br, tol=tol,
+                                                         max_iter=REFINE_ROUND))
+    return init, step, bracket, fin
 
 
 def _in_chunks(fn, idx: np.ndarray, chunk: int, *rows):
@@ -190,7 +200,7 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
     surface is there, and a step longer than a thing jumps over it (a street's 100 m ray
     steps >= 1 m; a pole is 15 cm). t units; host arrays.
     """
-    init, step, fin = _trace_fns(spec, int(round_steps), float(tol))
+    init, step, bracket, fin = _trace_fns(spec, int(round_steps), float(tol))
     origins = np.asarray(origins, np.float32)
     dirs = np.asarray(dirs, np.float32)
     far = np.asarray(far, np.float32)
@@ -224,9 +234,17 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
         state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
     t = miss_t.copy()
     found = np.flatnonzero(state.found)
-    if len(found):  # refine the bracketed rays only; the rest miss at far
-        t[found] = _in_chunks(lambda o, d, st, f: fin(params, o, d, st, f).t, found, chunk,
-                              origins, dirs, state, far)
+    if len(found):  # refine the bracketed rays only, in rounds; the rest miss at far
+        br = _in_chunks(bracket, found, chunk, state, far)  # [len(found)], fixed shapes
+        o_found, d_found = origins[found], dirs[found]
+        for _ in range(-(-REFINE_MAX_ITER // REFINE_ROUND)):
+            active = np.flatnonzero(~br.done)
+            if not len(active):
+                break
+            sub = _in_chunks(lambda o, d, b: fin(params, o, d, b), active, chunk,
+                             o_found, d_found, br)
+            br = jax.tree.map(lambda a, b: _put(a, active, b), br, sub)
+        t[found] = br.t
     return SurfaceHits(t=t, hit=np.asarray(state.found),
                        points=origins + t[:, None] * dirs)
 
