@@ -345,4 +345,9 @@ def get_config() -> ml_collections.ConfigDict:
     pl.rerun = ""  # comma-separated stages to recompute even when complete
     pl.profile_dir = ""  # jax.profiler traces of every stage run here, <dir>/<stage>/; "" = off (panrecon_jax/profiling.py)
     pl.profile_steps = 5  # with profile_dir: steps traced per training stage, after the compiling first
+    # JAX's persistent compilation cache, one folder per CPU under this (panrecon_jax/compile_cache.py):
+    # a later run of the same shapes loads its executables instead of compiling them; "" = off
+    pl.compile_cache_dir = "~/.cache/panrecon_jax/xla"
+    pl.compile_cache_min_s = 0.3  # only programs that took this long to compile are kept
+    pl.compile_cache_gib = 2.0  # least recently used programs are dropped above this size
     return c

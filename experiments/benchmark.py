@@ -24,7 +24,9 @@ same with field.grad_samples = K, an option; run_in_calibration_steps: the whole
 seconds / calibration step_s}, ratios_tuned (the same over calibration_tuned); the field
 keys (train_samples_per_s, step_s, compile_s, matmul_gflops, flops_ratio, peak_rss_mib,
 reference{...}) and geometry keys (mesh_extract_s_256, ...) top level; "association" (300k
-vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}.
+vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}
+with an empty compilation cache (every program compiled), with --warm also "run_warm", the
+same run again in a fresh workdir with the cache the first filled.
 Without the calibration script the ratios are null and the JSON says why.
 """
 
@@ -112,9 +114,12 @@ def run_calibration(script: Path, env: dict, *, tuned: bool = False) -> dict:
     return {**out, "malloc_tuning": _tuning_of(proc.stdout)} if tuned else out
 
 
-def run_default(env: dict, workdir: Path, overrides: list[str]) -> dict:
-    """Seconds of the whole default run (experiments/reconstruct.py, all stages) per stage."""
-    cmd = [sys.executable, str(HERE / "reconstruct.py"), f"--workdir={workdir}", *overrides]
+def run_default(env: dict, workdir: Path, overrides: list[str], compile_cache: Path) -> dict:
+    """Seconds of the whole default run (experiments/reconstruct.py, all stages) per stage,
+    its compilation cache in compile_cache (an empty folder: the run compiles everything)."""
+    cmd = [sys.executable, str(HERE / "reconstruct.py"), f"--workdir={workdir}",
+           f"--config.pipeline.compile_cache_dir={compile_cache}", *overrides]
+    env = {k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=HERE.parent)
     timings = workdir / "eval" / "timings.json"
     if proc.returncode != 0 or not timings.is_file():
@@ -139,6 +144,8 @@ def ratios(result: dict, calibration: str = "calibration") -> dict:
         out["default_step"] = cal / result["step_s"]
     if "run" in result:
         out["run_in_calibration_steps"] = result["run"]["total_s"] / cal
+    if "run_warm" in result:
+        out["warm_run_in_calibration_steps"] = result["run_warm"]["total_s"] / cal
     return out
 
 
@@ -149,6 +156,9 @@ def main() -> None:
                     help="comma-separated sections: " + ", ".join(SECTIONS))
     ap.add_argument("--run", action="store_true",
                     help="also time the whole default run (experiments/reconstruct.py)")
+    ap.add_argument("--warm", action="store_true",
+                    help="with --run: run it again in a fresh workdir with the compilation "
+                    "cache the first run filled (run_warm)")
     ap.add_argument("--run-workdir", default=None,
                     help="the run's workdir (default: a new temporary folder, removed after)")
     ap.add_argument("--allocator", default="system", choices=("system", "untuned", "fast"))
@@ -193,11 +203,14 @@ def main() -> None:
             result.update({(f"{name}_{k}" if k in clash else k): v for k, v in section.items()})
     if a.run:
         say("the whole default run ...")
-        if a.run_workdir:
-            result["run"] = run_default(env, Path(a.run_workdir), a.overrides)
-        else:
-            with tempfile.TemporaryDirectory(prefix="panrecon_bench_run_") as tmp:
-                result["run"] = run_default(env, Path(tmp), a.overrides)
+        with tempfile.TemporaryDirectory(prefix="panrecon_bench_run_") as tmp:
+            cache = Path(tmp) / "xla"  # empty: the timed run compiles all it runs
+            workdir = Path(a.run_workdir) if a.run_workdir else Path(tmp) / "run"
+            result["run"] = run_default(env, workdir, a.overrides, cache)
+            if a.warm:
+                say("the whole default run again, its programs in the compilation cache ...")
+                result["run_warm"] = run_default(env, Path(tmp) / "run_warm", a.overrides,
+                                                 cache)
     calibrate()
 
     def mean_step(rs):

@@ -21,7 +21,7 @@ from typing import Callable
 import ml_collections
 import numpy as np
 
-from panrecon_jax import profiling, validate
+from panrecon_jax import compile_cache, profiling, validate
 from panrecon_jax import workdir as wd
 from panrecon_jax.config import (base_defaults, class_registry, complete_from_defaults,
                                  config_to_dict, set_key, workdir_of)
@@ -245,6 +245,7 @@ def run(config: ml_collections.ConfigDict, *, log: Callable[[str], None] = print
     holds the workdir (its `.lock`, workdir_lock.py).
     """
     r = checked_run(config, log=log)
+    compile_cache.enable(config, log=log)  # before the first stage compiles anything
     with WorkdirLock(r.dir, log=log):
         return _run_stages(r)
 

@@ -158,9 +158,13 @@ def config_problems(config) -> list[str]:
             ("train.semantic_class_balance", 0, "a power >= 0 (0 = no class weights)"),
             ("train.semantic_class_weight_max", 1, ">= 1"),
             ("export.trace_start_voxels", 0, ">= 0 mesh voxels (0 = trace from the camera)"),
-            ("export.trace_step_voxels", 0, ">= 0 mesh voxels (0 = the march's own step)")):
+            ("export.trace_step_voxels", 0, ">= 0 mesh voxels (0 = the march's own step)"),
+            ("pipeline.compile_cache_min_s", 0, ">= 0 seconds of compilation")):
         if float(_value(config, key)) < low:
             out.append(f"config.{key}={_value(config, key)!r}: expected {what}")
+    if not float(config.pipeline.compile_cache_gib) > 0:
+        out.append(f"config.pipeline.compile_cache_gib={config.pipeline.compile_cache_gib!r}: "
+                   "expected a size > 0 GiB (compile_cache_dir='' turns the cache off)")
     if int(config.pipeline.profile_steps) < 1:
         out.append(f"config.pipeline.profile_steps must be >= 1 (training steps traced with "
                    f"pipeline.profile_dir), got {config.pipeline.profile_steps}")

@@ -22,6 +22,8 @@ def test_ratios_are_the_calibration_step_over_each_measured_time():
                                     "run_in_calibration_steps": 100.0}
     result["reference_grad_samples"] = {"8": {"step_s": 1.5}}
     assert bench.ratios(result)["reference_step_grad_samples_8"] == 4.0
+    result["run_warm"] = {"total_s": 540.0}
+    assert bench.ratios(result)["warm_run_in_calibration_steps"] == 90.0
     assert bench.ratios({"calibration": {"step_s": None}, "step_s": 1.0}) == {
         "reference_step": None, "default_step": None, "run_in_calibration_steps": None}
 
@@ -76,3 +78,22 @@ def test_main_without_the_calibration_script_says_why_and_gives_no_ratios(tmp_pa
     assert out["malloc_tuning"] == {"M_ARENA_MAX": 1} and "malloc_tuning" not in out.get(
         "reference", {})
     assert out["machine"]["cores"] >= 1 and "cpu" in out["machine"]
+
+
+def test_the_timed_run_compiles_into_the_cache_it_is_given_not_the_users(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_run(cmd, env, **kw):
+        seen["cmd"], seen["env"] = cmd, env
+        workdir = tmp_path / "wd"
+        (workdir / "eval").mkdir(parents=True)
+        (workdir / "eval" / "timings.json").write_text(json.dumps({"stage1": 2.0, "total": 2.0}))
+        return type("Done", (), {"returncode": 0, "stderr": ""})()
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    out = bench.run_default({"JAX_COMPILATION_CACHE_DIR": "/home/me/warm", "A": "1"},
+                            tmp_path / "wd", ["--config.seed=1"], tmp_path / "xla")
+    assert f"--config.pipeline.compile_cache_dir={tmp_path / 'xla'}" in seen["cmd"]
+    assert seen["cmd"][-1] == "--config.seed=1"  # the caller's overrides come last and win
+    assert "JAX_COMPILATION_CACHE_DIR" not in seen["env"] and seen["env"]["A"] == "1"
+    assert out["total_s"] == 2.0 and out["stages"] == {"stage1": 2.0}

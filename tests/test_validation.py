@@ -270,7 +270,9 @@ def test_an_unknown_name_lists_the_allowed_names(setup, key, value):
     ("export.trace_step_voxels", -0.5, "trace_step_voxels=-0.5: expected >= 0"),
     ("field.sky_layers", -1, "config.field.sky_layers=-1, field.sky_hidden=64: expected"),
     ("field.sky_hidden", 0, "field.sky_hidden=0: expected sky_layers >= 0"),
-    ("association.mask_band_cells", -1.0, "mask_band_cells=-1.0: expected mesh cells")])
+    ("association.mask_band_cells", -1.0, "mask_band_cells=-1.0: expected mesh cells"),
+    ("pipeline.compile_cache_gib", 0.0, "compile_cache_gib=0.0: expected a size > 0 GiB"),
+    ("pipeline.compile_cache_min_s", -1.0, "compile_cache_min_s=-1.0: expected >= 0 seconds")])
 def test_out_of_range_numbers_name_the_key(setup, key, value, expect):
     config = setup[2]
     group, name = key.split(".")

@@ -1,0 +1,77 @@
+"""JAX's persistent compilation cache for the pipeline's runs (config.pipeline.compile_cache_dir).
+
+Every process compiles the train steps, the sphere trace and the head queries again: about
+40 s of a default run on 2 cores (README, "Benchmarks"). With the cache on, a later run with
+the same shapes on the same machine loads the executables from disk instead of compiling.
+
+The cache is the user's and the machine's: one folder per CPU (model and feature flags),
+because XLA compiles CPU code for the host's instruction set and a shared home folder may be
+read by machines with others. JAX treats the cache as trusted code: it must not be a folder
+other users can write to. A user's own JAX_COMPILATION_CACHE_DIR wins over the config.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+from pathlib import Path
+from typing import Callable
+
+CPUINFO = Path("/proc/cpuinfo")
+JAX_ENV = "JAX_COMPILATION_CACHE_DIR"
+
+
+def _cpu_description() -> str:
+    """The CPU's model name and feature flags (Linux), else what `platform` knows of it."""
+    model = flags = ""
+    try:
+        for line in CPUINFO.read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key == "model name" and not model:
+                model = value.strip()
+            elif key in ("flags", "Features") and not flags:
+                flags = " ".join(sorted(value.split()))
+    except OSError:
+        pass
+    return "|".join((platform.machine(), model or platform.processor(), flags))
+
+
+def machine_tag() -> str:
+    """Folder name of this machine's cache: 16 hex digits of its CPU description."""
+    return hashlib.sha256(_cpu_description().encode()).hexdigest()[:16]
+
+
+def enable(config, log: Callable[[str], None] = print) -> Path | None:
+    """Turn the cache on for this process as config.pipeline says; the folder in use, or None.
+
+    Call before the first compilation you want cached (pipeline.run does, before any stage).
+    An empty compile_cache_dir turns it off; a folder that cannot be made leaves it off with
+    a message, since the run only goes slower without it.
+    """
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    own = os.environ.get(JAX_ENV, "")
+    root = str(config.pipeline.compile_cache_dir)
+    if own:
+        path = Path(own)
+    elif not root:
+        return None
+    else:
+        path = Path(root).expanduser() / machine_tag()
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            log(f"  config.pipeline.compile_cache_dir: cannot make {path} ({e.strerror}); "
+                "running without the compilation cache")
+            return None
+        if jax.config.jax_compilation_cache_dir != str(path):
+            compilation_cache.reset_cache()  # a cache opened earlier on another folder
+            jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(config.pipeline.compile_cache_min_s))
+    jax.config.update("jax_compilation_cache_max_size",
+                      int(float(config.pipeline.compile_cache_gib) * 2 ** 30))
+    return path
