@@ -7,7 +7,8 @@ the same shapes on the same machine loads the executables from disk instead of c
 The cache is the user's and the machine's: one folder per CPU (model and feature flags),
 because XLA compiles CPU code for the host's instruction set and a shared home folder may be
 read by machines with others. JAX treats the cache as trusted code: it must not be a folder
-other users can write to. A user's own JAX_COMPILATION_CACHE_DIR wins over the config.
+other users can write to. A user's own JAX_COMPILATION_CACHE_DIR wins over the config, with
+the rest of their JAX cache settings.
 """
 
 from __future__ import annotations
@@ -54,22 +55,21 @@ def enable(config, log: Callable[[str], None] = print) -> Path | None:
     from jax.experimental.compilation_cache import compilation_cache
 
     own = os.environ.get(JAX_ENV, "")
+    if own:  # the user's JAX settings, as they made them
+        return Path(own)
     root = str(config.pipeline.compile_cache_dir)
-    if own:
-        path = Path(own)
-    elif not root:
+    if not root:
         return None
-    else:
-        path = Path(root).expanduser() / machine_tag()
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            log(f"  config.pipeline.compile_cache_dir: cannot make {path} ({e.strerror}); "
-                "running without the compilation cache")
-            return None
-        if jax.config.jax_compilation_cache_dir != str(path):
-            compilation_cache.reset_cache()  # a cache opened earlier on another folder
-            jax.config.update("jax_compilation_cache_dir", str(path))
+    path = Path(root).expanduser() / machine_tag()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        log(f"  config.pipeline.compile_cache_dir: cannot make {path} ({e.strerror}); "
+            "running without the compilation cache")
+        return None
+    if jax.config.jax_compilation_cache_dir != str(path):
+        compilation_cache.reset_cache()  # a cache opened earlier on another folder
+        jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs",
                       float(config.pipeline.compile_cache_min_s))
     jax.config.update("jax_compilation_cache_max_size",

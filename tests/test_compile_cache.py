@@ -54,8 +54,11 @@ def test_an_empty_folder_turns_the_cache_off(restore_jax_cache):
 
 def test_the_users_own_jax_cache_folder_wins(tmp_path, monkeypatch, restore_jax_cache):
     monkeypatch.setenv(compile_cache.JAX_ENV, str(tmp_path / "mine"))
-    path = compile_cache.enable(_config(compile_cache_dir=str(tmp_path / "config")))
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    path = compile_cache.enable(_config(compile_cache_dir=str(tmp_path / "config"),
+                                        compile_cache_min_s=before + 1.0))
     assert path == tmp_path / "mine" and not (tmp_path / "config").exists()
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == before
 
 
 def test_a_folder_that_cannot_be_made_runs_without_the_cache(tmp_path, restore_jax_cache):
