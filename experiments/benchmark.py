@@ -44,6 +44,7 @@ sys.path[:0] = [str(HERE), str(HERE.parent)]  # machine_info; panrecon_jax
 from machine_info import machine  # noqa: E402
 from panrecon_jax.allocator import TUNING_ENV, fast_malloc_library  # noqa: E402
 
+JAX_CACHE_ENV = ("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE")  # JAX's cache variables
 CALIBRATION = HERE.parents[1] / "shared" / "bench" / "straightforward_step.py"
 SECTIONS = {
     "field": ("bench_field", "run_field_benchmarks", {}),
@@ -55,8 +56,10 @@ SECTIONS = {
 def section_env(allocator: str) -> dict:
     """The environment of a measured process: the system allocator (tuned, or glibc's
     defaults for "untuned"), or tcmalloc for "fast" (PANRECON_SYSTEM_MALLOC stops the
-    scripts re-executing under it)."""
-    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", TUNING_ENV)}
+    scripts re-executing under it); never the user's JAX compilation cache (compile times
+    are measured, and the run gets a cache of its own)."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("LD_PRELOAD", TUNING_ENV) and not k.startswith(JAX_CACHE_ENV)}
     env["PANRECON_SYSTEM_MALLOC"] = "1"
     if allocator == "untuned":
         env[TUNING_ENV] = "0"
@@ -119,7 +122,6 @@ def run_default(env: dict, workdir: Path, overrides: list[str], compile_cache: P
     its compilation cache in compile_cache (an empty folder: the run compiles everything)."""
     cmd = [sys.executable, str(HERE / "reconstruct.py"), f"--workdir={workdir}",
            f"--config.pipeline.compile_cache_dir={compile_cache}", *overrides]
-    env = {k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=HERE.parent)
     timings = workdir / "eval" / "timings.json"
     if proc.returncode != 0 or not timings.is_file():
@@ -172,6 +174,8 @@ def main() -> None:
     if bad:
         ap.error(f"unknown sections {bad}; choose from {list(SECTIONS)}")
     say = (lambda m: None) if a.json else (lambda m: print(m, file=sys.stderr, flush=True))
+    if a.warm and not a.run:
+        ap.error("--warm times the run again: it needs --run")
     if a.allocator == "fast" and fast_malloc_library() is None:
         ap.error("--allocator fast: no tcmalloc on this machine "
                  "(apt-get install libtcmalloc-minimal4)")

@@ -1,8 +1,9 @@
 """JAX's persistent compilation cache for the pipeline's runs (config.pipeline.compile_cache_dir).
 
-Every process compiles the train steps, the sphere trace and the head queries again: about
-40 s of a default run on 2 cores (README, "Benchmarks"). With the cache on, a later run with
-the same shapes on the same machine loads the executables from disk instead of compiling.
+Every process compiles the train steps, the sphere trace and the head queries again: a
+default run on 2 cores is about 34 s shorter with them from the cache (README,
+"Benchmarks"). With the cache on, a later run with the same shapes on the same machine
+loads the executables from disk instead of compiling.
 
 The cache is the user's and the machine's: one folder per CPU (model and feature flags),
 because XLA compiles CPU code for the host's instruction set and a shared home folder may be
@@ -49,16 +50,17 @@ def enable(config, log: Callable[[str], None] = print) -> Path | None:
 
     Call before the first compilation you want cached (pipeline.run does, before any stage).
     An empty compile_cache_dir turns it off; a folder that cannot be made leaves it off with
-    a message, since the run only goes slower without it.
+    a message, since the run only goes slower without it. Settings that differ from the
+    ones in use reopen the cache (JAX reads the size limit when it opens it).
     """
     import jax
-    from jax.experimental.compilation_cache import compilation_cache
 
-    own = os.environ.get(JAX_ENV, "")
-    if own:  # the user's JAX settings, as they made them
-        return Path(own)
+    if os.environ.get(JAX_ENV):  # the user's JAX settings, as they made them
+        in_use = jax.config.jax_compilation_cache_dir
+        return Path(in_use) if in_use else None
     root = str(config.pipeline.compile_cache_dir)
     if not root:
+        _apply(jax, None, {})
         return None
     path = Path(root).expanduser() / machine_tag()
     try:
@@ -66,12 +68,21 @@ def enable(config, log: Callable[[str], None] = print) -> Path | None:
     except OSError as e:
         log(f"  config.pipeline.compile_cache_dir: cannot make {path} ({e.strerror}); "
             "running without the compilation cache")
+        _apply(jax, None, {})
         return None
-    if jax.config.jax_compilation_cache_dir != str(path):
-        compilation_cache.reset_cache()  # a cache opened earlier on another folder
-        jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                      float(config.pipeline.compile_cache_min_s))
-    jax.config.update("jax_compilation_cache_max_size",
-                      int(float(config.pipeline.compile_cache_gib) * 2 ** 30))
+    _apply(jax, str(path), {
+        "jax_persistent_cache_min_compile_time_secs": float(config.pipeline.compile_cache_min_s),
+        "jax_compilation_cache_max_size": int(float(config.pipeline.compile_cache_gib) * 2 ** 30)})
     return path
+
+
+def _apply(jax, folder: str | None, settings: dict) -> None:
+    """Set JAX's cache folder (None: off) and settings, reopening the cache if any changed."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    wanted = {"jax_compilation_cache_dir": folder, **settings}
+    if all(getattr(jax.config, k) == v for k, v in wanted.items()):
+        return
+    compilation_cache.reset_cache()  # a cache opened earlier keeps its folder and size
+    for key, value in wanted.items():
+        jax.config.update(key, value)

@@ -3,16 +3,17 @@
 import importlib.util
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # one compilation cache for the session's processes (the xdist workers, the CLI tests' runs),
-# not the user's (config.pipeline.compile_cache_dir; a user's own JAX setting wins in both)
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
-    tempfile.gettempdir(), f"panrecon_jax_tests_xla_{os.getuid()}"))
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(2 << 30))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
+# apart from the runs' (config.pipeline.compile_cache_dir) and in the user's own home (JAX
+# runs what it holds); a user's own JAX cache settings win
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    os.environ.update({
+        "JAX_COMPILATION_CACHE_DIR": str(Path.home() / ".cache" / "panrecon_jax" / "tests_xla"),
+        "JAX_COMPILATION_CACHE_MAX_SIZE": str(2 << 30),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3"})
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 

@@ -91,9 +91,14 @@ def test_the_timed_run_compiles_into_the_cache_it_is_given_not_the_users(tmp_pat
         return type("Done", (), {"returncode": 0, "stderr": ""})()
 
     monkeypatch.setattr(bench.subprocess, "run", fake_run)
-    out = bench.run_default({"JAX_COMPILATION_CACHE_DIR": "/home/me/warm", "A": "1"},
-                            tmp_path / "wd", ["--config.seed=1"], tmp_path / "xla")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "/home/me/warm")
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    monkeypatch.setenv("PANRECON_SOMETHING", "1")
+    env = bench.section_env("system")
+    assert not any(k.startswith(("JAX_COMPILATION", "JAX_PERSISTENT")) for k in env)
+    assert env["PANRECON_SOMETHING"] == "1"
+    out = bench.run_default(env, tmp_path / "wd", ["--config.seed=1"], tmp_path / "xla")
     assert f"--config.pipeline.compile_cache_dir={tmp_path / 'xla'}" in seen["cmd"]
     assert seen["cmd"][-1] == "--config.seed=1"  # the caller's overrides come last and win
-    assert "JAX_COMPILATION_CACHE_DIR" not in seen["env"] and seen["env"]["A"] == "1"
+    assert seen["env"] == env
     assert out["total_s"] == 2.0 and out["stages"] == {"stage1": 2.0}

@@ -46,18 +46,26 @@ def test_the_cache_is_a_folder_per_machine_under_the_configured_root(tmp_path,
     assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
 
 
-def test_an_empty_folder_turns_the_cache_off(restore_jax_cache):
-    before = jax.config.jax_compilation_cache_dir
+def test_an_empty_folder_turns_the_cache_off(tmp_path, restore_jax_cache):
+    assert compile_cache.enable(_config(compile_cache_dir=str(tmp_path))) is not None
     assert compile_cache.enable(_config(compile_cache_dir="")) is None
-    assert jax.config.jax_compilation_cache_dir == before
+    assert not jax.config.jax_compilation_cache_dir  # off, though it was on in this process
+
+
+def test_new_settings_on_the_same_folder_take_effect(tmp_path, restore_jax_cache):
+    compile_cache.enable(_config(compile_cache_dir=str(tmp_path), compile_cache_gib=0.5))
+    compile_cache.enable(_config(compile_cache_dir=str(tmp_path), compile_cache_gib=1.0))
+    assert jax.config.jax_compilation_cache_max_size == 2 ** 30
 
 
 def test_the_users_own_jax_cache_folder_wins(tmp_path, monkeypatch, restore_jax_cache):
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))  # as JAX read it
     monkeypatch.setenv(compile_cache.JAX_ENV, str(tmp_path / "mine"))
     before = jax.config.jax_persistent_cache_min_compile_time_secs
     path = compile_cache.enable(_config(compile_cache_dir=str(tmp_path / "config"),
                                         compile_cache_min_s=before + 1.0))
     assert path == tmp_path / "mine" and not (tmp_path / "config").exists()
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "mine")
     assert jax.config.jax_persistent_cache_min_compile_time_secs == before
 
 

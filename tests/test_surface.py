@@ -179,6 +179,36 @@ def test_compacted_rounds_trace_the_same_surface_as_one_march():
     np.testing.assert_allclose(r, 0.5, atol=0.05)  # the init is a sphere up to grid noise
 
 
+def test_renders_refined_in_rounds_equal_one_refinement_of_every_ray(monkeypatch):
+    """views.trace_rays with rounds of REFINE_ROUND gives the very t of one round of them
+    all (REFINE_ROUND = REFINE_MAX_ITER: the refinement before rounds)."""
+    from pathlib import Path
+
+    from panrecon_jax.config import load_config
+    from panrecon_jax.field import model
+    from panrecon_jax.geometry import views
+
+    cfg = load_config(str(Path(__file__).resolve().parents[1] / "configs" / "smoke.py"))
+    spec = model.FieldSpec.from_config(cfg.field)
+    params = model.init_field(jax.random.PRNGKey(1), spec)
+    rng = np.random.default_rng(7)
+    o = rng.uniform(-0.2, 0.2, size=(700, 3)).astype(np.float32)
+    d = rng.normal(size=(700, 3)).astype(np.float32)
+    far = np.full(700, 1.5, np.float32)
+
+    def trace(round_iters):
+        monkeypatch.setattr(views, "REFINE_ROUND", round_iters)
+        views._trace_fns.cache_clear()  # its refinement round closes over REFINE_ROUND
+        return views.trace_rays(params, spec, o, d, 0.0, far, n_steps=30, chunk=128,
+                                tol=1e-6)
+
+    rounds, whole = trace(4), trace(views.REFINE_MAX_ITER)
+    views._trace_fns.cache_clear()
+    assert rounds.hit.mean() > 0.9
+    np.testing.assert_array_equal(rounds.hit, whole.hit)
+    np.testing.assert_array_equal(rounds.t, whole.t)
+
+
 def test_depth_holes_are_traced_on_the_field_and_only_the_holes():
     """A field that is exactly the floor z = 0 (the plane init): traced holes get the floor's
     z-depth, pixels looking at the sky stay holes, measured pixels are kept as they are."""

@@ -144,7 +144,7 @@ def label_images(params: dict, K: np.ndarray, c2w: np.ndarray, height: int, widt
 # converge in 2-4, a chunk's slowest ray in up to 11 (room, docs/method.md), and one round
 # for the whole chunk ran all its rays that long; at most REFINE_MAX_ITER in all
 REFINE_ROUND = 4
-REFINE_MAX_ITER = 40
+REFINE_MAX_ITER = 10 * REFINE_ROUND  # whole rounds
 
 
 @functools.lru_cache(maxsize=8)
@@ -223,30 +223,41 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
         return SurfaceHits(t=z, hit=z.astype(bool), points=np.zeros((0, 3), np.float32))
     state = _in_chunks(lambda o, d, n: init(params, o, d, n), everything, chunk,
                        origins, dirs, near_a)
-    for _ in range(-(-int(n_steps) // int(round_steps))):
-        active = np.flatnonzero(~state.done(far))
-        if not len(active):
-            break
+    def march_rows(st):  # the step of each ray: finer near a guided start
         steps = min_step if fine_until is None else np.where(
-            state.t < fine_until, fine_min_step, min_step).astype(np.float32)
-        sub = _in_chunks(lambda o, d, st, f, m: step(params, o, d, st, f, m), active, chunk,
-                         origins, dirs, state, far, steps)
-        state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
+            st.t < fine_until, fine_min_step, min_step).astype(np.float32)
+        return origins, dirs, far, steps
+
+    state = _in_rounds(lambda o, d, f, m, st: step(params, o, d, st, f, m), state,
+                       lambda st: st.done(far), march_rows,
+                       rounds=-(-int(n_steps) // int(round_steps)), chunk=chunk)
     t = miss_t.copy()
     found = np.flatnonzero(state.found)
     if len(found):  # refine the bracketed rays only, in rounds; the rest miss at far
         br = _in_chunks(bracket, found, chunk, state, far)  # [len(found)], fixed shapes
         o_found, d_found = origins[found], dirs[found]
-        for _ in range(-(-REFINE_MAX_ITER // REFINE_ROUND)):
-            active = np.flatnonzero(~br.done)
-            if not len(active):
-                break
-            sub = _in_chunks(lambda o, d, b: fin(params, o, d, b), active, chunk,
-                             o_found, d_found, br)
-            br = jax.tree.map(lambda a, b: _put(a, active, b), br, sub)
+        br = _in_rounds(lambda o, d, b: fin(params, o, d, b), br, lambda b: b.done,
+                        lambda b: (o_found, d_found), rounds=REFINE_MAX_ITER // REFINE_ROUND,
+                        chunk=chunk)
         t[found] = br.t
     return SurfaceHits(t=t, hit=np.asarray(state.found),
                        points=origins + t[:, None] * dirs)
+
+
+def _in_rounds(fn, state, done: Callable, rows_of: Callable, *, rounds: int, chunk: int):
+    """state after up to `rounds` calls of fn(*rows, state) on its rays not done(state) only
+    (host-side compaction: a converged ray stops costing SDF queries).
+
+    state: pytree of host arrays [R, ...]; done(state) -> bool [R]; rows_of(state) -> the
+    other row arrays [R, ...] fn takes, in order; fn returns the new state of its rays.
+    """
+    for _ in range(rounds):
+        active = np.flatnonzero(~done(state))
+        if not len(active):
+            break
+        sub = _in_chunks(fn, active, chunk, *rows_of(state), state)
+        state = jax.tree.map(lambda a, b: _put(a, active, b), state, sub)
+    return state
 
 
 def _put(full: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
