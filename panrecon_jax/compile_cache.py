@@ -45,6 +45,16 @@ def machine_tag() -> str:
     return hashlib.sha256(_cpu_description().encode()).hexdigest()[:16]
 
 
+def jax_settings(config, folder: str | None) -> dict:
+    """JAX's config options (name -> value) for config.pipeline's cache in folder (None: off);
+    the same names upper-cased are their environment variables."""
+    if folder is None:
+        return {"jax_compilation_cache_dir": None}
+    return {"jax_compilation_cache_dir": folder,
+            "jax_persistent_cache_min_compile_time_secs": float(config.pipeline.compile_cache_min_s),
+            "jax_compilation_cache_max_size": int(float(config.pipeline.compile_cache_gib) * 2 ** 30)}
+
+
 def enable(config, log: Callable[[str], None] = print) -> Path | None:
     """Turn the cache on for this process as config.pipeline says; the folder in use, or None.
 
@@ -59,28 +69,22 @@ def enable(config, log: Callable[[str], None] = print) -> Path | None:
         in_use = jax.config.jax_compilation_cache_dir
         return Path(in_use) if in_use else None
     root = str(config.pipeline.compile_cache_dir)
-    if not root:
-        _apply(jax, None, {})
-        return None
-    path = Path(root).expanduser() / machine_tag()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        log(f"  config.pipeline.compile_cache_dir: cannot make {path} ({e.strerror}); "
-            "running without the compilation cache")
-        _apply(jax, None, {})
-        return None
-    _apply(jax, str(path), {
-        "jax_persistent_cache_min_compile_time_secs": float(config.pipeline.compile_cache_min_s),
-        "jax_compilation_cache_max_size": int(float(config.pipeline.compile_cache_gib) * 2 ** 30)})
+    path = Path(root).expanduser() / machine_tag() if root else None
+    if path is not None:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            log(f"  config.pipeline.compile_cache_dir: cannot make {path} ({e.strerror}); "
+                "running without the compilation cache")
+            path = None
+    _apply(jax, jax_settings(config, None if path is None else str(path)))
     return path
 
 
-def _apply(jax, folder: str | None, settings: dict) -> None:
-    """Set JAX's cache folder (None: off) and settings, reopening the cache if any changed."""
+def _apply(jax, wanted: dict) -> None:
+    """Set JAX's cache options `wanted` (jax_settings), reopening the cache if any changed."""
     from jax.experimental.compilation_cache import compilation_cache
 
-    wanted = {"jax_compilation_cache_dir": folder, **settings}
     if all(getattr(jax.config, k) == v for k, v in wanted.items()):
         return
     compilation_cache.reset_cache()  # a cache opened earlier keeps its folder and size

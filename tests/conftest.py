@@ -6,20 +6,22 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# one compilation cache for the session's processes (the xdist workers, the CLI tests' runs),
-# apart from the runs' (config.pipeline.compile_cache_dir) and in the user's own home (JAX
-# runs what it holds); a user's own JAX cache settings win
-if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    os.environ.update({
-        "JAX_COMPILATION_CACHE_DIR": str(Path.home() / ".cache" / "panrecon_jax" / "tests_xla"),
-        "JAX_COMPILATION_CACHE_MAX_SIZE": str(2 << 30),
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3"})
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from panrecon_jax.allocator import tune_glibc_malloc  # noqa: E402
 
 tune_glibc_malloc()  # before any JAX computation: the tests' steps run as fast as the scripts'
+
+from panrecon_jax import compile_cache  # noqa: E402
+from panrecon_jax.config import base_defaults  # noqa: E402
+
+# one compilation cache for the session's processes (the xdist workers, the CLI tests' runs),
+# apart from the runs' and in the user's own home (JAX runs what it holds), with the runs'
+# size and time settings; a user's own JAX cache settings win
+if not os.environ.get(compile_cache.JAX_ENV):  # read by JAX at import, below
+    os.environ.update({name.upper(): str(value) for name, value in compile_cache.jax_settings(
+        base_defaults(), str(Path.home() / ".cache" / "panrecon_jax" / "tests_xla")).items()})
 
 import jax  # noqa: E402
 from hypothesis import settings  # noqa: E402

@@ -223,6 +223,7 @@ def trace_rays(params: dict, spec: FieldSpec, origins: np.ndarray, dirs: np.ndar
         return SurfaceHits(t=z, hit=z.astype(bool), points=np.zeros((0, 3), np.float32))
     state = _in_chunks(lambda o, d, n: init(params, o, d, n), everything, chunk,
                        origins, dirs, near_a)
+
     def march_rows(st):  # the step of each ray: finer near a guided start
         steps = min_step if fine_until is None else np.where(
             st.t < fine_until, fine_min_step, min_step).astype(np.float32)
