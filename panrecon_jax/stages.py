@@ -288,7 +288,8 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
     holes = _hole_share(depth)
     if holes < float(r.config.association.render_fallback_min_holes):
         return None
-    if str(r.config.association.hole_depth) == "mesh":
+    by_mesh = str(r.config.association.hole_depth) == "mesh"
+    if by_mesh:
         from panrecon_jax.association import visibility
 
         r.log(f"  {holes:.1%} of depth pixels are holes: a z-buffer raster of the stage-1 mesh")
@@ -302,7 +303,8 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
         bar.update()
         return frame_depth(i)
 
-    save_npy_frames(path, scene.num_frames, read, np.float32)
+    # the raster's NumPy work runs on all cores; the tracer's XLA programs use them already
+    save_npy_frames(path, scene.num_frames, read, np.float32, threads=by_mesh)
     bar.close()
     return np.load(path, mmap_mode="r")
 

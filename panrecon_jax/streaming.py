@@ -13,9 +13,11 @@ random batches would otherwise leave the whole file resident.
 
 from __future__ import annotations
 
+import collections
 import mmap
 import os
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Generic, TypeVar
 
 import numpy as np
@@ -44,39 +46,63 @@ class LazySequence(Sequence, Generic[T]):
             i += self._length
         if not 0 <= i < self._length:
             raise IndexError(f"index {index} out of range for {self._length} items")
-        if self._last is None or self._last[0] != i:
-            self._last = (i, self._read(i))
-        return self._last[1]
+        last = self._last  # one read of the shared slot: threads may read items at once
+        if last is None or last[0] != i:
+            last = (i, self._read(i))
+            self._last = last
+        return last[1]
 
     def map(self, fn: Callable[[T], U]) -> "LazySequence[U]":
         """The lazy sequence of fn(item)."""
         return LazySequence(self._length, lambda i: fn(self[i]))
 
 
-def checked_frames(n: int, read: Callable[[int], np.ndarray], dtype,
-                   what: str) -> Iterator[np.ndarray]:
+def threaded_map(fn: Callable[[int], T], n: int, *, workers: int | None = None) -> Iterator[T]:
+    """fn(0), ..., fn(n - 1) in order, computed by a pool of threads (one per core unless
+    `workers`) at most two items a thread ahead of the reader: per-frame NumPy work releases
+    the GIL, so independent frames run on all cores in bounded memory. An item's exception
+    is raised when the reader reaches it."""
+    workers = max(1, min(int(n), workers or os.cpu_count() or 1))
+    if workers == 1:
+        yield from (fn(i) for i in range(n))
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        ahead: collections.deque = collections.deque()
+        for i in range(n):
+            ahead.append(pool.submit(fn, i))
+            if len(ahead) > 2 * workers:
+                yield ahead.popleft().result()
+        while ahead:
+            yield ahead.popleft().result()
+
+
+def checked_frames(n: int, read: Callable[[int], np.ndarray], dtype, what: str, *,
+                   threads: bool = False) -> Iterator[np.ndarray]:
     """read(0), ..., read(n - 1) as `dtype`, one at a time, each checked to have frame 0's
-    shape; `what` names the source in the errors."""
+    shape; `what` names the source in the errors. threads: read by `threaded_map` (read must
+    be thread-safe NumPy work)."""
     if n < 1:
         raise ValueError(f"{what}: no frames")
-    first = np.asarray(read(0), dtype)
-    yield first
-    for k in range(1, n):
-        frame = np.asarray(read(k), dtype)
-        if frame.shape != first.shape:
+    items = threaded_map(read, n) if threads else (read(k) for k in range(n))
+    first = None
+    for k, item in enumerate(items):
+        frame = np.asarray(item, dtype)
+        if first is None:
+            first = frame
+        elif frame.shape != first.shape:
             raise ValueError(f"{what}: frame {k} has shape {frame.shape}, frame 0 "
                              f"{first.shape}")
         yield frame
 
 
 def save_npy_frames(path: str | os.PathLike, n: int, read: Callable[[int], np.ndarray],
-                    dtype) -> tuple[int, ...]:
+                    dtype, *, threads: bool = False) -> tuple[int, ...]:
     """Write read(0..n-1) (equal shapes) as one .npy array [n, ...] of `dtype`, a frame at a
-    time and atomically (workdir.atomic_path); returns its shape."""
+    time and atomically (workdir.atomic_path); returns its shape. threads: checked_frames'."""
     from panrecon_jax.workdir import atomic_path
 
     dtype = np.dtype(dtype)
-    frames = checked_frames(n, read, dtype, str(path))
+    frames = checked_frames(n, read, dtype, str(path), threads=threads)
     first = next(frames)
     shape = (int(n), *first.shape)
     with atomic_path(path) as tmp:

@@ -3,6 +3,7 @@ frames, and the host batcher that reads only the drawn pixels (same batch as on 
 
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import jax
@@ -14,7 +15,7 @@ from panrecon_jax import stages
 from panrecon_jax.association import associate, load_association, save_association
 from panrecon_jax.config import load_config
 from panrecon_jax.data.scene import SceneNorm
-from panrecon_jax.streaming import LazySequence
+from panrecon_jax.streaming import LazySequence, threaded_map
 from panrecon_jax.perception.stage import load_perception, run_perception
 from panrecon_jax.train.batcher import sample_batch, sample_batch_host
 from perception_toy import CONFIGS, toy_config, toy_scene
@@ -141,3 +142,44 @@ def test_frames_max_of_a_memory_mapped_stack_reads_it_in_blocks(tmp_path):
     assert frames_max(mapped, block=2) == frames_max(stack) == 999
     assert frames_max(mapped[:, 1], block=3) == int(stack[:, 1].max())  # a view of the map
     assert frames_max(np.zeros((0, 3), np.uint16)) == 0
+
+
+def test_threaded_map_keeps_order_bounds_lookahead_and_raises_at_the_item():
+    started, consumed = [], []
+
+    def fn(i):
+        started.append(i)
+        if i == 7:
+            raise ValueError("frame 7 is bad")
+        time.sleep(0.002 * (i % 3))  # items finish out of order
+        return i * i
+
+    out = threaded_map(fn, 12, workers=2)
+    for k in range(7):
+        assert next(out) == k * k
+        consumed.append(k)
+        assert max(started) <= k + 2 * 2  # never more than two items a worker ahead
+    with pytest.raises(ValueError, match="frame 7"):
+        next(out)
+    assert list(threaded_map(lambda i: -i, 5, workers=1)) == [0, -1, -2, -3, -4]
+    assert list(threaded_map(lambda i: i, 0)) == []
+
+
+def test_observe_on_threads_equals_one_frame_at_a_time(monkeypatch):
+    from panrecon_jax.association import graph
+    from panrecon_jax.streaming import threaded_map as pooled
+
+    cfg = load_config(str(CONFIGS / "smoke.py")).association
+    mesh, K, c2w, depth, _, labels = sc.chair_beside_table(6)
+    seen = []
+    monkeypatch.setattr(graph, "threaded_map",
+                        lambda fn, n: seen.append(n) or pooled(fn, n, workers=3))
+    threaded = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    assert seen == [6]  # observe went through the pool
+    monkeypatch.setattr(graph, "threaded_map", lambda fn, n: (fn(i) for i in range(n)))
+    serial = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
+    for name in ("vertex_instance", "vertex_class", "instance_class"):
+        np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name))
+    for a, b in zip(threaded.associated, serial.associated):
+        np.testing.assert_array_equal(a.instance, b.instance)
+        np.testing.assert_array_equal(a.semantic, b.semantic)

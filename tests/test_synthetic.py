@@ -85,6 +85,25 @@ def test_room_is_deterministic_from_seed(room):
         np.testing.assert_array_equal(getattr(room.offpath, key), getattr(again.offpath, key))
 
 
+def test_frames_rendered_on_threads_equal_one_frame_at_a_time():
+    from panrecon_jax.data import primitives as prim
+
+    parts = prim.PartSet.pack([
+        prim.Part(kind=prim.QUAD, center=(0.0, 0.0, 0.0), size=(1.5, 1.5, 0.0), semantic=1,
+                  instance=0),
+        prim.Part(kind=prim.BOX, center=(0.2, 0.0, 0.3), size=(0.3, 0.2, 0.3), semantic=2,
+                  instance=1)])
+    K = raycast.intrinsics_from_fov(48, 64, 70.0)
+    c2w = np.stack([raycast.look_at((2.0 * np.cos(a), 2.0 * np.sin(a), 1.2), (0, 0, 0.2))
+                    for a in np.linspace(0.0, 2.0, 5)])
+    frames = raycast.render_frames(parts, K, c2w, 48, 64)
+    for i in range(len(c2w)):
+        one = raycast.render_frame(parts, K, c2w[i], 48, 64)
+        assert (one.semantic == 2).any()  # the box is in view: the frames differ
+        for key in ("rgb", "depth", "semantic", "instance"):
+            np.testing.assert_array_equal(frames[key][i], getattr(one, key), err_msg=key)
+
+
 def test_room_class_list_matches_the_config():
     config_names = ClassRegistry.from_specs(load_config(str(REPO / "configs/base.py"))
                                             .data.classes).names

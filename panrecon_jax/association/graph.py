@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from panrecon_jax.association import visibility
+from panrecon_jax.streaming import threaded_map
 from panrecon_jax.perception.labels import FrameLabels
 
 
@@ -105,11 +106,11 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
     s = int(segment.max()) + 1 if segment.size else 0
     c1 = thing.shape[0]
     n_frames = len(labels)
-    node_semantic = np.zeros((s, c1), np.int64)
-    masks, hits, vis, scores = [], [], [], []
-    q0 = 0
     cols = visibility.columns(vertices)
-    for f in range(n_frames):
+
+    def frame(f: int) -> tuple:
+        """(masks [Q, 3], scores [Q], vis [N, 4], hits [M, 3] with frame-local mask indices,
+        node_semantic [S, C + 1]) of frame f."""
         lab = labels[f]
         d = visibility.merged_depth(depth[f], None if rendered_depth is None
                                     else rendered_depth[f])
@@ -130,8 +131,7 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
         m1 = lab.num_instances + 1
         to_q = np.zeros(m1, np.int64)  # per-frame id -> 1 + local mask index (0 = no mask)
         to_q[ids] = np.arange(1, ids.size + 1)
-        masks.append(np.stack([np.full(ids.size, f), ids, lab.instance_class[ids]], 1))
-        scores.append(lab.instance_score[ids])
+        masks = np.stack([np.full(ids.size, f), ids, lab.instance_class[ids]], 1)
         cov = render >= 0
         node = render[cov]
         mask_of_px = to_q[inst]  # 1 + local mask index of each pixel (0 = no mask)
@@ -143,14 +143,25 @@ def observe(segment: np.ndarray, vertices: np.ndarray, spacing: np.ndarray,
         area = np.bincount(node, minlength=s)
         labelled = np.bincount(node, weights=(sem[cov] > 0) | (inst[cov] > 0), minlength=s)
         seen_nodes = np.flatnonzero(area)
-        vis.append(np.stack([np.full(seen_nodes.size, f), seen_nodes, area[seen_nodes],
-                             labelled[seen_nodes].astype(np.int64)], 1))
+        vis = np.stack([np.full(seen_nodes.size, f), seen_nodes, area[seen_nodes],
+                        labelled[seen_nodes].astype(np.int64)], 1)
         key = np.bincount(node * (ids.size + 1) + mq, minlength=s * (ids.size + 1))
         nz = np.flatnonzero(key)
         nz = nz[nz % (ids.size + 1) > 0]
-        hits.append(np.stack([q0 + nz % (ids.size + 1) - 1, nz // (ids.size + 1), key[nz]], 1))
-        node_semantic += np.bincount(node * c1 + sem[cov], minlength=s * c1).reshape(s, c1)
-        q0 += ids.size
+        hits = np.stack([nz % (ids.size + 1) - 1, nz // (ids.size + 1), key[nz]], 1)
+        node_sem = np.bincount(node * c1 + sem[cov], minlength=s * c1).reshape(s, c1)
+        return masks, lab.instance_score[ids], vis, hits, node_sem
+
+    masks, scores, vis, hits = [], [], [], []
+    node_semantic = np.zeros((s, c1), np.int64)
+    q0 = 0
+    for m, score_f, vis_f, hits_f, node_sem in threaded_map(frame, n_frames):  # frame order
+        masks.append(m)
+        scores.append(score_f)
+        vis.append(vis_f)
+        hits.append(hits_f + np.array([q0, 0, 0]))  # frame-local -> global mask index
+        node_semantic += node_sem
+        q0 += len(m)
     masks = np.concatenate(masks) if masks else np.zeros((0, 3), np.int64)
     hits = np.concatenate(hits) if hits else np.zeros((0, 3), np.int64)
     vis = np.concatenate(vis) if vis else np.zeros((0, 4), np.int64)

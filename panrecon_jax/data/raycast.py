@@ -19,6 +19,7 @@ from panrecon_jax.data import camera
 from panrecon_jax.data import primitives as prim
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.data.scene import Scene
+from panrecon_jax.streaming import threaded_map
 
 NEAR_M = 0.02  # parts wholly nearer than this plane (camera z) are skipped
 LIGHTS = ((np.array([0.35, 0.55, 1.0]), 0.55), (np.array([-0.7, -0.35, 0.45]), 0.3))
@@ -230,8 +231,10 @@ def render_frames(parts: prim.PartSet, K: np.ndarray, c2w: np.ndarray, height: i
            "depth": np.empty((n, height, width), np.float32),
            "semantic": np.empty((n, height, width), np.uint16),
            "instance": np.empty((n, height, width), np.uint16)}
-    for i in range(n):
-        frame = render_frame(parts, K, c2w[i], height, width, max_depth=max_depth)
+
+    frames = threaded_map(lambda i: render_frame(parts, K, c2w[i], height, width,
+                                                 max_depth=max_depth), n)
+    for i, frame in enumerate(frames):
         for key in out:
             out[key][i] = getattr(frame, key)
     return out

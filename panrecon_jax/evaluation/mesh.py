@@ -12,6 +12,7 @@ room's 170 m^2: 1.4 cm), so the samples' spacing, not the geometry, set the numb
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import numpy as np
@@ -131,7 +132,10 @@ def mesh_metrics(pred_mesh: trimesh.Trimesh, gt_mesh: trimesh.Trimesh, *, K: np.
     if cull:
         pred = pred[observed_mask(pred, K=K, c2w=c2w, depth=depth, margin_m=cull_margin_m)]
         gt = gt[observed_mask(gt, K=K, c2w=c2w, depth=depth, margin_m=cull_margin_m)]
-    out = distance_metrics(surface_distance(pred, gt_mesh, seed=seed),
-                           surface_distance(gt, pred_mesh, seed=seed), threshold_m=threshold_m)
+    # the two directions are independent, and their KD-tree and NumPy work releases the GIL
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        d_pred, d_gt = pool.map(lambda a: surface_distance(*a, seed=seed),
+                                ((pred, gt_mesh), (gt, pred_mesh)))
+    out = distance_metrics(d_pred, d_gt, threshold_m=threshold_m)
     out.update(num_pred_points=int(len(pred)), num_gt_points=int(len(gt)))
     return out
