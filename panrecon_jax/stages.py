@@ -11,6 +11,7 @@ import contextlib
 import functools
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -298,10 +299,13 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
     else:
         frame_depth = _traced_hole_depth(r, scene, depth, holes)
     bar = tqdm(total=scene.num_frames, desc="hole depth", leave=False)
+    lock = threading.Lock()  # read runs on several threads where by_mesh
 
     def read(i: int) -> np.ndarray:
-        bar.update()
-        return frame_depth(i)
+        out = frame_depth(i)
+        with lock:
+            bar.update()
+        return out
 
     # the raster's NumPy work runs on all cores; the tracer's XLA programs use them already
     save_npy_frames(path, scene.num_frames, read, np.float32, threads=by_mesh)

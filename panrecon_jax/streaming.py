@@ -57,16 +57,30 @@ class LazySequence(Sequence, Generic[T]):
         return LazySequence(self._length, lambda i: fn(self[i]))
 
 
+MAX_THREADS = 4  # threaded_map's default cap: each thread holds a frame's temporaries
+# (a mesh raster's are ~300 MB), and the GIL-bound parts of NumPy gain little past a few
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask: a Slurm or container limit)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
 def threaded_map(fn: Callable[[int], T], n: int, *, workers: int | None = None) -> Iterator[T]:
-    """fn(0), ..., fn(n - 1) in order, computed by a pool of threads (one per core unless
-    `workers`) at most two items a thread ahead of the reader: per-frame NumPy work releases
-    the GIL, so independent frames run on all cores in bounded memory. An item's exception
-    is raised when the reader reaches it."""
-    workers = max(1, min(int(n), workers or os.cpu_count() or 1))
+    """fn(0), ..., fn(n - 1) in order, computed by `workers` threads (default: the usable
+    cores, at most MAX_THREADS), at most two items a thread ahead of the reader, so memory
+    stays that of a few items. Much of NumPy's array work releases the GIL, so independent
+    frames' NumPy work runs on several cores at once. An item's exception is raised when
+    the reader reaches it; a reader that stops early cancels the items not yet started."""
+    workers = max(1, min(int(n), workers or min(usable_cores(), MAX_THREADS)))
     if workers == 1:
         yield from (fn(i) for i in range(n))
         return
-    with ThreadPoolExecutor(max_workers=workers) as pool:
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
         ahead: collections.deque = collections.deque()
         for i in range(n):
             ahead.append(pool.submit(fn, i))
@@ -74,6 +88,8 @@ def threaded_map(fn: Callable[[int], T], n: int, *, workers: int | None = None) 
                 yield ahead.popleft().result()
         while ahead:
             yield ahead.popleft().result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def checked_frames(n: int, read: Callable[[int], np.ndarray], dtype, what: str, *,
@@ -83,16 +99,19 @@ def checked_frames(n: int, read: Callable[[int], np.ndarray], dtype, what: str, 
     be thread-safe NumPy work)."""
     if n < 1:
         raise ValueError(f"{what}: no frames")
-    items = threaded_map(read, n) if threads else (read(k) for k in range(n))
-    first = None
-    for k, item in enumerate(items):
-        frame = np.asarray(item, dtype)
-        if first is None:
-            first = frame
-        elif frame.shape != first.shape:
-            raise ValueError(f"{what}: frame {k} has shape {frame.shape}, frame 0 "
-                             f"{first.shape}")
-        yield frame
+    items = threaded_map(read, n, workers=None if threads else 1)
+    try:
+        first = None
+        for k, item in enumerate(items):
+            frame = np.asarray(item, dtype)
+            if first is None:
+                first = frame
+            elif frame.shape != first.shape:
+                raise ValueError(f"{what}: frame {k} has shape {frame.shape}, frame 0 "
+                                 f"{first.shape}")
+            yield frame
+    finally:
+        items.close()  # a bad frame or an early stop: the frames read ahead are dropped
 
 
 def save_npy_frames(path: str | os.PathLike, n: int, read: Callable[[int], np.ndarray],

@@ -3,6 +3,7 @@ frames, and the host batcher that reads only the drawn pixels (same batch as on 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from types import SimpleNamespace
 
@@ -145,7 +146,7 @@ def test_frames_max_of_a_memory_mapped_stack_reads_it_in_blocks(tmp_path):
 
 
 def test_threaded_map_keeps_order_bounds_lookahead_and_raises_at_the_item():
-    started, consumed = [], []
+    started = []
 
     def fn(i):
         started.append(i)
@@ -157,29 +158,56 @@ def test_threaded_map_keeps_order_bounds_lookahead_and_raises_at_the_item():
     out = threaded_map(fn, 12, workers=2)
     for k in range(7):
         assert next(out) == k * k
-        consumed.append(k)
-        assert max(started) <= k + 2 * 2  # never more than two items a worker ahead
+        time.sleep(0.05)  # a slow reader: an unbounded map would start every item by now
+        assert max(started) == min(k + 2 * 2, 11)  # exactly two items a worker ahead
     with pytest.raises(ValueError, match="frame 7"):
         next(out)
     assert list(threaded_map(lambda i: -i, 5, workers=1)) == [0, -1, -2, -3, -4]
     assert list(threaded_map(lambda i: i, 0)) == []
 
 
+def test_threaded_map_reader_stopping_early_cancels_the_rest():
+    started = []
+    out = threaded_map(lambda i: started.append(i) or time.sleep(0.01), 100, workers=2)
+    next(out)
+    out.close()  # the reader stops: the queued items not yet started never run
+    time.sleep(0.1)
+    assert len(started) <= 1 + 2 * 2
+
+
 def test_observe_on_threads_equals_one_frame_at_a_time(monkeypatch):
-    from panrecon_jax.association import graph
+    from panrecon_jax.association import graph, superfaces, visibility
     from panrecon_jax.streaming import threaded_map as pooled
 
-    cfg = load_config(str(CONFIGS / "smoke.py")).association
     mesh, K, c2w, depth, _, labels = sc.chair_beside_table(6)
-    seen = []
-    monkeypatch.setattr(graph, "threaded_map",
-                        lambda fn, n: seen.append(n) or pooled(fn, n, workers=3))
-    threaded = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
-    assert seen == [6]  # observe went through the pool
-    monkeypatch.setattr(graph, "threaded_map", lambda fn, n: (fn(i) for i in range(n)))
-    serial = associate(mesh, K, c2w, depth, labels, sc.CLASSES, cfg)
-    for name in ("vertex_instance", "vertex_class", "instance_class"):
-        np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name))
-    for a, b in zip(threaded.associated, serial.associated):
-        np.testing.assert_array_equal(a.instance, b.instance)
-        np.testing.assert_array_equal(a.semantic, b.semantic)
+    vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    edges = superfaces.mesh_edges(faces, len(vertices))
+    segment = superfaces.felzenszwalb_segments(
+        len(vertices), edges, superfaces.edge_weights(vertices, mesh.vertex_normals, edges),
+        k=0.05, min_size=20)
+    spacing = visibility.vertex_spacing(vertices, edges)
+    rendered = depth + 0.01  # a hole-depth stack beside the sensor's
+    thing = sc.CLASSES.thing_mask()
+
+    def observed(workers, band=1.0):
+        monkeypatch.setattr(graph, "threaded_map",
+                            lambda fn, n: pooled(fn, n, workers=workers))
+        lazy = LazySequence(len(labels), lambda f: labels[f])  # read on the threads
+        return graph.observe(segment, vertices, spacing, K, c2w, depth, lazy, thing,
+                             tol=0.05, rendered_depth=rendered, mask_band_cells=band)
+
+    threaded, serial = observed(2), observed(1)
+    assert threaded.hit_mask.size and threaded.mask_frame.size > len(labels)
+    for field in dataclasses.fields(serial):
+        a, b = getattr(threaded, field.name), getattr(serial, field.name)
+        assert np.asarray(a).dtype == np.asarray(b).dtype, field.name
+        np.testing.assert_array_equal(a, b, err_msg=field.name)
+    # each hit is of a mask of a frame that saw that superface, at most the mask's pixels
+    # (masks not grown): a hit credited to another frame's mask fails one or the other
+    obs = observed(2, band=0.0)
+    seen = set(zip(obs.vis_frame.tolist(), obs.vis_node.tolist()))
+    assert all((int(obs.mask_frame[q]), int(n)) in seen
+               for q, n in zip(obs.hit_mask, obs.hit_node))
+    area = np.array([(labels[f].instance == m).sum()
+                     for f, m in zip(obs.mask_frame, obs.mask_local)])
+    assert np.all(np.bincount(obs.hit_mask, weights=obs.hit_count, minlength=len(area)) <= area)

@@ -85,9 +85,13 @@ def test_room_is_deterministic_from_seed(room):
         np.testing.assert_array_equal(getattr(room.offpath, key), getattr(again.offpath, key))
 
 
-def test_frames_rendered_on_threads_equal_one_frame_at_a_time():
+def test_frames_rendered_on_threads_equal_one_frame_at_a_time(monkeypatch):
     from panrecon_jax.data import primitives as prim
+    from panrecon_jax.streaming import threaded_map
 
+    used = []
+    monkeypatch.setattr(raycast, "threaded_map",  # two threads even on a one-core runner
+                        lambda fn, n: used.append(n) or threaded_map(fn, n, workers=2))
     parts = prim.PartSet.pack([
         prim.Part(kind=prim.QUAD, center=(0.0, 0.0, 0.0), size=(1.5, 1.5, 0.0), semantic=1,
                   instance=0),
@@ -97,9 +101,11 @@ def test_frames_rendered_on_threads_equal_one_frame_at_a_time():
     c2w = np.stack([raycast.look_at((2.0 * np.cos(a), 2.0 * np.sin(a), 1.2), (0, 0, 0.2))
                     for a in np.linspace(0.0, 2.0, 5)])
     frames = raycast.render_frames(parts, K, c2w, 48, 64)
+    assert used == [5]
+    assert len({frames["rgb"][i].tobytes() for i in range(5)}) == 5  # five different views
     for i in range(len(c2w)):
         one = raycast.render_frame(parts, K, c2w[i], 48, 64)
-        assert (one.semantic == 2).any()  # the box is in view: the frames differ
+        assert (one.semantic == 2).any()  # the box is in view
         for key in ("rgb", "depth", "semantic", "instance"):
             np.testing.assert_array_equal(frames[key][i], getattr(one, key), err_msg=key)
 

@@ -12,7 +12,6 @@ room's 170 m^2: 1.4 cm), so the samples' spacing, not the geometry, set the numb
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import numpy as np
@@ -20,6 +19,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from panrecon_jax.data import camera
+from panrecon_jax.streaming import threaded_map
 
 DepthSource = np.ndarray | Callable[[int], np.ndarray]
 METRICS_VERSION = 1  # raise when mesh_metrics' numbers change: stored ones are then recomputed
@@ -132,10 +132,9 @@ def mesh_metrics(pred_mesh: trimesh.Trimesh, gt_mesh: trimesh.Trimesh, *, K: np.
     if cull:
         pred = pred[observed_mask(pred, K=K, c2w=c2w, depth=depth, margin_m=cull_margin_m)]
         gt = gt[observed_mask(gt, K=K, c2w=c2w, depth=depth, margin_m=cull_margin_m)]
-    # the two directions are independent, and their KD-tree and NumPy work releases the GIL
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        d_pred, d_gt = pool.map(lambda a: surface_distance(*a, seed=seed),
-                                ((pred, gt_mesh), (gt, pred_mesh)))
+    # the two directions are independent: their KD-tree queries and NumPy work run at once
+    pairs = ((pred, gt_mesh), (gt, pred_mesh))
+    d_pred, d_gt = threaded_map(lambda i: surface_distance(*pairs[i], seed=seed), 2)
     out = distance_metrics(d_pred, d_gt, threshold_m=threshold_m)
     out.update(num_pred_points=int(len(pred)), num_gt_points=int(len(gt)))
     return out
