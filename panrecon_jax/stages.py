@@ -307,7 +307,8 @@ def _fallback_depth(r, scene, depth: np.ndarray, mesh, path: Path) -> np.ndarray
             bar.update()
         return out
 
-    # the raster's NumPy work runs on all cores; the tracer's XLA programs use them already
+    # the raster's NumPy work runs on several threads; the tracer's XLA programs use the cores
+    # already
     save_npy_frames(path, scene.num_frames, read, np.float32, threads=by_mesh)
     bar.close()
     return np.load(path, mmap_mode="r")
