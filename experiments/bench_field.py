@@ -109,15 +109,17 @@ def step_flops(config) -> float:
 def step_inputs(config, stage: int, data, norm):
     """(initial TrainState, DeviceData) of `stage`'s step on data: stage 2 takes labelled's
     labels and continues a fresh stage-1 field, as the pipeline continues stage 1's."""
+    depth_pixels = float(config.train.depth_ray_share) > 0  # the street's LiDAR-pixel share
     if stage == 2:
         from panrecon_jax.config import class_registry
 
         registry = class_registry(config)
         dev = labelled(data, config).to_device(norm, thing_mask=registry.thing_mask(),
-                                               num_instances=int(config.field.max_instances))
+                                               num_instances=int(config.field.max_instances),
+                                               depth_pixels=depth_pixels)
         params = loop.initial_params(config, 2, init_params=loop.initial_params(config, 1))
     else:
-        dev = data.to_device(norm)
+        dev = data.to_device(norm, depth_pixels=depth_pixels)
         params = loop.initial_params(config, 1)
     state = init_state(params, step_mod.optimizer_for(config, stage=stage), int(config.seed))
     return state, dev

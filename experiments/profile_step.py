@@ -1,11 +1,12 @@
 """Where the time of a train step goes: a jax.profiler trace, summed by source module.
 
   python experiments/profile_step.py [--reference] [--stage 2] [--steps 5] [--json]
-                                      [--trace_dir DIR] [--top 15]
+                                      [--trace_dir DIR] [--top 15] [--config CONFIG]
 
 Traces `--steps` steady-state steps of the stage-1 (or stage-2) step on bench_field's box
 room, in the CPU default configuration or the fixed reference one (`--reference`:
-bench_field.REFERENCE), and sums the XLA ops' own time from the trace's Perfetto JSON.
+bench_field.REFERENCE), or another config's step on the same frames (`--config
+configs/synthetic_street.py`: the street's settings, e.g. every sample's SDF gradient), and sums the XLA ops' own time from the trace's Perfetto JSON.
 Each op is attributed through the compiled HLO's metadata to the project module whose line
 produced it (`field/hash_encoding.py`, `field/heads.py`, `field/render.py`, `field/losses.py`,
 optax, ...) and to its pass: `forward`, `backward` (ops under JAX's `transpose`, the
@@ -126,15 +127,16 @@ def op_seconds(trace_json: Path, module: str) -> dict[str, float]:
     return dict(total)
 
 
-def _step_and_state(stage: int, reference: bool):
-    config = load_config(str(CONFIGS / "base.py"), REFERENCE if reference else {})
+def _step_and_state(stage: int, reference: bool, config_path: str):
+    config = load_config(config_path, REFERENCE if reference else {})
     state, dev = step_inputs(config, stage, *box_room())
     return step_mod.make_train_step(config, stage=stage), state, dev
 
 
 def profile(*, stage: int = 1, reference: bool = False, steps: int = 5,
-            trace_dir: str | None = None, top: int = 15) -> dict:
-    fn, state, dev = _step_and_state(stage, reference)
+            trace_dir: str | None = None, top: int = 15,
+            config_path: str = str(CONFIGS / "base.py")) -> dict:
+    fn, state, dev = _step_and_state(stage, reference, config_path)
     hlo = fn.lower(state, dev).compile().as_text()
     for _ in range(2):  # compile + one warm step
         state, m = fn(state, dev)
@@ -163,7 +165,7 @@ def profile(*, stage: int = 1, reference: bool = False, steps: int = 5,
     def ranked(d: dict) -> dict:
         return {k: round(v, 4) for k, v in sorted(d.items(), key=lambda kv: -kv[1])}
 
-    return {"stage": stage, "config": "reference" if reference else "default",
+    return {"stage": stage, "config": ("reference " if reference else "") + Path(config_path).stem,
             "steps": steps, "step_s": float(np.median(times)),
             "ops_s": round(sum(ops.values()) / steps, 4),
             "by_module": ranked(by["module"]), "by_pass": ranked(by["pass"]),
@@ -180,10 +182,12 @@ def main() -> None:
     ap.add_argument("--trace_dir", default=None, help="keep the trace here (default: a "
                     "temporary folder, printed)")
     ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--config", default=str(CONFIGS / "base.py"),
+                    help="the config whose step to trace (the box room's frames either way)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     out = profile(stage=a.stage, reference=a.reference, steps=a.steps, trace_dir=a.trace_dir,
-                  top=a.top)
+                  top=a.top, config_path=a.config)
     if a.json:
         print(json.dumps(out, indent=2))
         return

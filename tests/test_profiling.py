@@ -10,10 +10,12 @@ import numpy as np
 
 from panrecon_jax import profiling
 from panrecon_jax.train import loop
+from panrecon_jax.train import step as step_mod
 from tests.conftest import REPO
 from tests.test_train import box_room, make_config
 
 sys.path.insert(0, str(REPO / "experiments"))
+import bench_field  # noqa: E402
 import profile_step  # noqa: E402
 
 
@@ -75,3 +77,16 @@ def test_ops_are_attributed_to_their_python_function(tmp_path):
     ops = profile_step.op_seconds(trace, module)
     assert ops and set(ops) <= set(sources) and all(v >= 0 for v in ops.values())
     assert np.isfinite(sum(ops.values()))
+
+
+def test_step_inputs_carry_the_lidar_pixels_a_street_config_draws_from():
+    """profile_step --config configs/synthetic_street.py: its half-LiDAR batch needs them."""
+    config = make_config(**{"train.depth_ray_share": 0.5})
+    data, norm = box_room()
+    for stage in (1, 2):
+        state, dev = bench_field.step_inputs(config, stage, data, norm)
+        assert dev.depth_pixels is not None and dev.depth_pixels.shape[0] > 0
+        _, metrics = step_mod.make_train_step(config, stage=stage)(state, dev)
+        assert np.isfinite(float(metrics["loss"]))
+    state, dev = bench_field.step_inputs(make_config(), 1, data, norm)
+    assert dev.depth_pixels is None  # the uniform draw does not hold the index
