@@ -12,6 +12,7 @@ import functools
 import shutil
 import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -451,6 +452,8 @@ def _association_labeller(r, key: str):
         return None
     from scipy.spatial import cKDTree
 
+    from panrecon_jax.streaming import thread_count
+
     a = wd.load_npz(r.path("association", "vertices.npz"))
     tree = cKDTree(np.asarray(a["vertices"], np.float64))
     cls, inst = np.asarray(a["vertex_class"]), np.asarray(a["vertex_instance"])
@@ -458,7 +461,7 @@ def _association_labeller(r, key: str):
     def label_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if len(points) == 0:
             return cls[:0], inst[:0]
-        _, nearest = tree.query(np.asarray(points, np.float64))
+        _, nearest = tree.query(np.asarray(points, np.float64), workers=thread_count())
         return cls[nearest], inst[nearest]
 
     return label_points
@@ -548,7 +551,9 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
     so a render the export wrote before the key existed is scored as one written now).
     mesh: the exported mesh (trimesh), the traced views' TraceGuide as in the export.
     """
+    from panrecon_jax.export.renders import RENDER_THREADS
     from panrecon_jax.geometry.views import drop_small_segments, label_images, surface_render_fn
+    from panrecon_jax.streaming import threaded_map
 
     share = float(r.config.export.min_segment_share)
     how = str(r.config.eval.render)
@@ -559,15 +564,21 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
                 for i in range(test.num_frames)]
     if how != "surface":
         raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")
-    render_fn, out = None, []
-    for i, name in enumerate(tqdm(test.names, desc="eval views", leave=False)):
-        pred = _read_test_render(r.path("export", "renders"), name, test.height, test.width)
-        if pred is None:  # export skipped, scaled, or files removed: trace the view here
-            render_fn = render_fn or surface_render_fn(
-                params, r.norm, r.config.field, thing, instance_class=_instance_class(r),
-                guide=None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces),
-                point_labels=_association_point_labels(r))
-            pred = render_fn(test.K[i], test.c2w[i], test.height, test.width)
+    written = [_read_test_render(r.path("export", "renders"), name, test.height, test.width)
+               for name in test.names]
+    todo = [i for i, pred in enumerate(written) if pred is None]  # export skipped, scaled,
+    traced = iter(())  # or files removed: trace those views here, two at a time (RENDER_THREADS)
+    if todo:
+        render_fn = surface_render_fn(
+            params, r.norm, r.config.field, thing, instance_class=_instance_class(r),
+            guide=None if mesh is None else _trace_guide(r, mesh.vertices, mesh.faces),
+            point_labels=_association_point_labels(r))
+        traced = threaded_map(lambda j: render_fn(test.K[todo[j]], test.c2w[todo[j]],
+                                                  test.height, test.width),
+                              len(todo), workers=RENDER_THREADS)
+    out = []
+    for pred in tqdm(written, desc="eval views", leave=False):
+        pred = next(traced) if pred is None else pred
         if "semantic" in pred:
             pred["semantic"], pred["instance"] = drop_small_segments(
                 pred["semantic"], pred["instance"], thing, share)
@@ -671,23 +682,27 @@ def run_eval(r) -> None:
                 {"rgb": np.asarray(test.rgb[k]), "semantic": gt[0][k], "instance": gt[1][k]},
                 {"rgb": preds[k]["rgb"], "semantic": preds[k]["semantic"],
                  "instance": preds[k]["instance"]})
-    off = r.scene.offpath
-    if off is not None and off.num_frames and off.has_labels:
-        preds = _view_predictions(r, params, off, thing, mesh)
-        scores, _ = _view_scores(r, preds, off, protocol)
-        metrics.update({f"offpath_{k}": scores[k] for k in VIEW_KEYS})
-    if r.scene.gt_mesh is not None and r.scene.classes is not None:
-        gt_mesh = observed_gt_in_run_ids(r.scene, r.classes,
-                                         margin_m=float(r.config.eval.cull_margin_m))
-        lab3d = mesh_label_metrics(mesh, ply["semantic"], ply["instance"], gt_mesh,
-                                   num_classes=r.classes.num_classes, thing_mask=thing,
-                                   max_dist_m=float(r.config.eval.mesh_label_max_dist_m),
-                                   protocol=protocol)
-        metrics.update(mesh_miou=lab3d["mesh_miou"], mesh_mcov=lab3d["mesh_mcov"])
-    up = up_from_cameras(r.scene.c2w)
-    figures = make_figures(r.dir, r.classes, comparisons=comparisons,
-                           mesh={"vertices": ply["vertices"], "faces": ply["faces"],
-                                 "semantic": ply["semantic"], "instance": ply["instance"]}, up=up)
+    # the figures (the top view rasterises the whole mesh in NumPy) beside the off-path traces
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        figures = pool.submit(
+            make_figures, r.dir, r.classes, comparisons=comparisons,
+            mesh={"vertices": ply["vertices"], "faces": ply["faces"],
+                  "semantic": ply["semantic"], "instance": ply["instance"]},
+            up=up_from_cameras(r.scene.c2w))
+        off = r.scene.offpath
+        if off is not None and off.num_frames and off.has_labels:
+            preds = _view_predictions(r, params, off, thing, mesh)
+            scores, _ = _view_scores(r, preds, off, protocol)
+            metrics.update({f"offpath_{k}": scores[k] for k in VIEW_KEYS})
+        if r.scene.gt_mesh is not None and r.scene.classes is not None:
+            gt_mesh = observed_gt_in_run_ids(r.scene, r.classes,
+                                             margin_m=float(r.config.eval.cull_margin_m))
+            lab3d = mesh_label_metrics(mesh, ply["semantic"], ply["instance"], gt_mesh,
+                                       num_classes=r.classes.num_classes, thing_mask=thing,
+                                       max_dist_m=float(r.config.eval.mesh_label_max_dist_m),
+                                       protocol=protocol)
+            metrics.update(mesh_miou=lab3d["mesh_miou"], mesh_mcov=lab3d["mesh_mcov"])
+        figures = figures.result()
     timings = {s: r.stage_seconds(s) for s in ("perception", "stage1", "association", "stage2",
                                                "export") if r.stage_seconds(s) is not None}
     report_metrics = {("pq" if k == "pq_s" else k): v for k, v in metrics.items()

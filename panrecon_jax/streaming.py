@@ -69,13 +69,18 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def thread_count() -> int:
+    """threaded_map's default number of threads: the usable cores, at most MAX_THREADS."""
+    return min(usable_cores(), MAX_THREADS)
+
+
 def threaded_map(fn: Callable[[int], T], n: int, *, workers: int | None = None) -> Iterator[T]:
     """fn(0), ..., fn(n - 1) in order, computed by `workers` threads (default: the usable
     cores, at most MAX_THREADS), at most two items a thread ahead of the reader, so memory
     stays that of a few items. Much of NumPy's array work releases the GIL, so independent
     frames' NumPy work runs on several cores at once. An item's exception is raised when
     the reader reaches it; a reader that stops early cancels the items not yet started."""
-    workers = max(1, min(int(n), workers or min(usable_cores(), MAX_THREADS)))
+    workers = max(1, min(int(n), workers or thread_count()))
     if workers == 1:
         yield from (fn(i) for i in range(n))
         return

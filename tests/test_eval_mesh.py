@@ -79,6 +79,34 @@ def test_culling_drops_occluded_and_out_of_view_geometry():
     assert not no_depth.any()
 
 
+def test_observed_mask_on_threads_is_the_one_thread_mask():
+    """Runs of frames on threads, ORed: the same mask as one frame after another, with and
+    without normals; a bad frame's error still names it."""
+    rng = np.random.default_rng(5)
+    n = 7
+    yaw = rng.uniform(-0.6, 0.6, n)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    c2w[:, 0, 0], c2w[:, 0, 2], c2w[:, 2, 0], c2w[:, 2, 2] = (np.cos(yaw), np.sin(yaw),
+                                                              -np.sin(yaw), np.cos(yaw))
+    c2w[:, 0, 3] = rng.uniform(-1, 1, n)
+    depth = rng.uniform(1.0, 4.0, (n, 128, 128)).astype(np.float32)
+    depth[2] = 0.0  # a frame without depth sees nothing
+    pts = rng.uniform([-3, -1, 0.5], [3, 1, 4.5], (5000, 3))
+    normals = rng.normal(size=pts.shape)
+    normals[::7] = 0.0  # seen from either side
+    kw = dict(K=np.repeat(K, n, 0), c2w=c2w, depth=depth)
+    for nrm in (None, normals):
+        one = observed_mask(pts, normals=nrm, **kw)
+        assert 0.05 < one.mean() < 0.95  # the check is not vacuous
+        for workers in (2, 3, 16):
+            np.testing.assert_array_equal(observed_mask(pts, normals=nrm, workers=workers,
+                                                        **kw), one)
+    bad = list(depth)
+    bad[5] = depth[5][0]
+    with pytest.raises(ValueError, match="depth of frame 5"):
+        observed_mask(pts, depth=lambda i: bad[i], K=kw["K"], c2w=c2w, workers=2)
+
+
 def test_mesh_metrics_errors_name_the_input():
     with pytest.raises(ValueError, match="pred_mesh"):
         mesh_metrics(trimesh.Trimesh(), plane(2.0), K=K, c2w=C2W, depth=DEPTH, n_samples=10)

@@ -2,6 +2,7 @@
 
 import json
 import re
+import time
 
 import numpy as np
 import plyfile
@@ -198,8 +199,11 @@ def test_smooth_path_edge_cases():
         renders.smooth_path(np.full((2, 4, 4), np.nan), 3)
 
 
-def fake_render_fn(calls):
+def fake_render_fn(calls, slow_first: float = 0.0):
     def render(K, c2w, height, width):
+        if slow_first and not calls:  # the first view finishes after the next ones
+            calls.append(None)
+            time.sleep(slow_first)
         calls.append((np.array(K), np.array(c2w), height, width))
         yy, xx = np.mgrid[:height, :width]
         sem = (xx * 6 // width).astype(np.int32)
@@ -215,10 +219,14 @@ def test_renders_written_with_sizes_and_dtypes(tmp_path):
     calls = []
     K = np.array([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
     keys = random_poses(np.random.default_rng(2), 3)
-    out = renders.write_renders(tmp_path / "renders", fake_render_fn(calls), K, keys, 24, 32,
-                                CLASSES, names=["a", "b", "c"])
-    assert sorted(out) == ["a", "b", "c"] and len(calls) == 3
-    np.testing.assert_allclose(calls[1][1], keys[1])
+    out = renders.write_renders(tmp_path / "renders", fake_render_fn(calls, slow_first=0.3),
+                                K, keys, 24, 32, CLASSES, names=["a", "b", "c"])
+    assert list(out) == ["a", "b", "c"] and len(calls) == 4  # the first call's marker + 3
+    np.testing.assert_allclose(calls[-1][1], keys[0])  # two at a time: view a finished last
+    for name, pose in zip("abc", keys):  # and each view's files are its own pose's render
+        expected = fake_render_fn([])(K, pose, 24, 32)["depth"]
+        np.testing.assert_array_equal(read_image(out[name]["depth_mm"], unchanged=True),
+                                      np.where(expected > 0, np.round(expected * 1000), 0))
     files = sorted(p.name for p in (tmp_path / "renders").iterdir())
     assert len(files) == 27 and all(not f.startswith(".") for f in files)
     for kind in ("rgb", "depth", "semantic", "instance", "panoptic"):
@@ -246,8 +254,10 @@ def test_path_renders_and_bad_render_output(tmp_path):
     calls = []
     out = renders.write_path_renders(tmp_path, fake_render_fn(calls), K, keys, 5, 12, 16,
                                      CLASSES)
-    assert list(out) == [f"path_{i:03d}" for i in range(5)]
-    np.testing.assert_allclose(calls[-1][1], keys[-1], atol=1e-9)
+    assert list(out) == [f"path_{i:03d}" for i in range(5)] and len(calls) == 5
+    expected = fake_render_fn([])(K, keys[-1], 12, 16)["depth"]  # the path ends at the last key
+    np.testing.assert_array_equal(read_image(out["path_004"]["depth_mm"], unchanged=True),
+                                  np.where(expected > 0, np.round(expected * 1000), 0))
 
     def broken(K, c2w, height, width):
         return {"rgb": np.zeros((height, width, 3)), "depth": np.zeros((height, width)),

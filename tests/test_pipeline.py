@@ -296,3 +296,34 @@ def test_a_box_trim_outside_0_to_50_percent_is_reported_before_any_stage(trim):
     problems = config_problems(load_config("configs/smoke.py", {"data.box_trim_percent": trim}))
     assert any(f"config.data.box_trim_percent={trim!r}: expected a percentage" in p
                for p in problems), problems
+
+
+def test_eval_traces_the_views_whose_export_renders_are_missing_in_their_place(smoke_run,
+                                                                               tmp_path):
+    """Views without the export's files are traced in eval (two at a time): each prediction
+    is its own view's, the labels of the render the export wrote for it."""
+    import shutil
+
+    import trimesh
+
+    from panrecon_jax import stages
+
+    workdir, config = smoke_run[0], smoke_run[1]
+    copy = tmp_path / "run"
+    shutil.copytree(workdir, copy)
+    r = pipeline.Run(load_config("configs/smoke.py", {"workdir": str(copy)}))
+    test, thing = stages._test_scene(r), r.classes.thing_mask()
+    params = stages._final_params(r)
+    ply = read_labelled_ply(copy / "export" / "panoptic_mesh.ply")
+    mesh = trimesh.Trimesh(ply["vertices"], ply["faces"], process=False)
+    written = stages._view_predictions(r, params, test, thing, mesh)
+    assert len(test.names) >= 3
+    for name in test.names[0::2]:  # views 0, 2, ...: traced; 1, 3, ...: read
+        for f in (copy / "export" / "renders").glob(f"{name}_*.png"):
+            f.unlink()
+    mixed = stages._view_predictions(r, params, test, thing, mesh)
+    assert len(mixed) == len(written)
+    for k, (a, b) in enumerate(zip(written, mixed)):
+        for key in ("semantic", "instance"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"view {k} {key}")
+    assert len({written[k]["semantic"].tobytes() for k in range(len(written))}) > 1  # views differ

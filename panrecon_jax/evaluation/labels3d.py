@@ -20,6 +20,7 @@ from panrecon_jax.evaluation.instance import coverage
 from panrecon_jax.evaluation.mesh import observed_mask
 from panrecon_jax.evaluation.panoptic import panoptic_quality
 from panrecon_jax.evaluation.semantic import confusion, miou_macc
+from panrecon_jax.streaming import thread_count
 
 
 def _gt_labels(gt_mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
@@ -62,7 +63,8 @@ def observed_part(gt_mesh: trimesh.Trimesh, *, K: np.ndarray, c2w: np.ndarray, d
     """
     sem, inst = _gt_labels(gt_mesh)
     seen = observed_mask(np.asarray(gt_mesh.vertices), K=K, c2w=c2w, depth=depth,
-                         margin_m=margin_m, normals=_facing_normals(gt_mesh))
+                         margin_m=margin_m, normals=_facing_normals(gt_mesh),
+                         workers=thread_count())
     out = trimesh.Trimesh(np.asarray(gt_mesh.vertices)[seen], np.zeros((0, 3), np.int64),
                           process=False)
     out.vertex_attributes = {"semantic": sem[seen], "instance": inst[seen]}
@@ -116,12 +118,12 @@ def mesh_label_metrics(pred_mesh: trimesh.Trimesh, pred_sem: np.ndarray, pred_in
         raise ValueError(f"thing_mask must be bool [{num_classes + 1}], got {thing.shape}")
     gv = np.asarray(gt_mesh.vertices, np.float64)
 
-    dist, nearest_pred = cKDTree(pv).query(gv, workers=1)
+    dist, nearest_pred = cKDTree(pv).query(gv, workers=thread_count())
     on_gt_sem, on_gt_inst = pred_sem[nearest_pred], pred_inst[nearest_pred]
     if max_dist_m > 0:
         far = dist > max_dist_m
         on_gt_sem, on_gt_inst = np.where(far, 0, on_gt_sem), np.where(far, 0, on_gt_inst)
-    _, nearest_gt = cKDTree(gv).query(pv, workers=1)
+    _, nearest_gt = cKDTree(gv).query(pv, workers=thread_count())
     kw = dict(num_classes=num_classes, thing=thing, protocol=protocol)
     fwd = _scores(on_gt_sem, on_gt_inst, gt_sem, gt_inst, **kw)
     back = _scores(pred_sem, pred_inst, gt_sem[nearest_gt], gt_inst[nearest_gt], **kw)

@@ -26,7 +26,8 @@ METRICS_VERSION = 1  # raise when mesh_metrics' numbers change: stored ones are 
 
 
 def observed_mask(points: np.ndarray, *, K: np.ndarray, c2w: np.ndarray, depth: DepthSource,
-                  margin_m: float = 0.05, normals: np.ndarray | None = None) -> np.ndarray:
+                  margin_m: float = 0.05, normals: np.ndarray | None = None,
+                  workers: int = 1) -> np.ndarray:
     """bool [P]: world points [P, 3] seen by at least one frame (see module docstring).
 
     K [N, 3, 3], c2w [N, 4, 4]; depth: float [N, H, W] metres (0 = none) or a callable
@@ -34,7 +35,9 @@ def observed_mask(points: np.ndarray, *, K: np.ndarray, c2w: np.ndarray, depth: 
     sees a point of nonzero normal only from its front (n . (camera - point) > 0), so a face
     lying on another surface (a box's bottom on the floor, a back against a wall) passes the
     depth test but is never seen; zero rows are seen from either side. Loops over frames,
-    projecting only points not yet seen.
+    projecting only points not yet seen; workers > 1 splits the frames into that many runs
+    of consecutive frames on threads (streaming.threaded_map) and ORs their masks: the same
+    mask, since whether a frame sees a point does not depend on the other points.
     """
     K, c2w = np.asarray(K), np.asarray(c2w)
     if K.ndim != 3 or K.shape[1:] != (3, 3) or c2w.shape != (len(K), 4, 4):
@@ -44,9 +47,20 @@ def observed_mask(points: np.ndarray, *, K: np.ndarray, c2w: np.ndarray, depth: 
         if np.shape(normals) != np.shape(points):
             raise ValueError(f"normals {np.shape(normals)} must match points {np.shape(points)}")
         normals = np.asarray(normals, np.float64)
-        either_side = ~normals.any(axis=1)
+    runs = np.array_split(np.arange(len(K)), max(1, min(int(workers), len(K))))
     seen = np.zeros(len(points), bool)
-    for i in range(len(K)):
+    for part in threaded_map(lambda j: _seen_in(points, K, c2w, depth, margin_m, normals,
+                                                runs[j]), len(runs), workers=len(runs)):
+        seen |= part
+    return seen
+
+
+def _seen_in(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth: DepthSource,
+             margin_m: float, normals: np.ndarray | None, frames: np.ndarray) -> np.ndarray:
+    """bool [P]: observed_mask over the frame indices `frames` only."""
+    either_side = None if normals is None else ~normals.any(axis=1)
+    seen = np.zeros(len(points), bool)
+    for i in frames:
         todo = np.flatnonzero(~seen)
         if todo.size == 0:
             break

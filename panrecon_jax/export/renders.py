@@ -24,7 +24,10 @@ from scipy.spatial.transform import Rotation, RotationSpline
 
 from panrecon_jax.data.classes import ClassRegistry
 from panrecon_jax.export import palettes
+from panrecon_jax.streaming import threaded_map
 from panrecon_jax.workdir import write_png
+
+RENDER_THREADS = 2  # views rendered at once (write_renders; docs/stages.md, "Threads")
 
 RenderFn = Callable[[np.ndarray, np.ndarray, int, int], Mapping[str, np.ndarray]]
 UINT16_MAX = np.iinfo(np.uint16).max
@@ -168,9 +171,11 @@ def write_renders(folder: str | os.PathLike, render_fn: RenderFn, K: np.ndarray,
     if len(names) != len(c2w) or len(set(names)) != len(names):
         raise ValueError(f"names: need {len(c2w)} distinct view names, got {len(names)}")
     out = {}
-    for name, k, pose in zip(names, K, c2w):
-        images = _check_render(name, render_fn(k, pose, int(height), int(width)),
-                               int(height), int(width))
+    # two views in flight: one view's NumPy (mesh raster, labels) runs beside the other's XLA
+    rendered = threaded_map(lambda i: render_fn(K[i], c2w[i], int(height), int(width)),
+                            len(c2w), workers=RENDER_THREADS)
+    for name, images in zip(names, rendered):
+        images = _check_render(name, images, int(height), int(width))
         out[name] = write_view(folder, name, images, classes, depth_range=depth_range)
     return out
 
