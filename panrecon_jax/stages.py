@@ -43,11 +43,19 @@ def _train_data(r, scene, cache: Path, labels=None, features=None):
     """TrainData of scene's frames (+ stage 2's labels: a lazy sequence of [2, H, W]
     semantic / instance maps): in memory, or, when they will stay on the host in training
     (batcher.frames_on_host), streamed a frame at a time into memory-mapped files in cache."""
+    from panrecon_jax.data.scene import LazyFrames
     from panrecon_jax.train.batcher import TrainData, frames_gib, frames_on_host, stack_frames
 
     gib = frames_gib(scene.num_frames, scene.height, scene.width, labels=labels is not None,
                      features=features)
     streamed = frames_on_host(r.config, gib)
+    if bool(r.config.train.distributed):  # each process reads its own frames (distributed.py)
+        data = TrainData.from_scene(scene, lazy=True)
+        if labels is None:
+            return data
+        hw = (scene.height, scene.width)
+        return data.with_labels(*(LazyFrames(range(len(labels)), lambda i, k=k: labels[i][k],
+                                             hw, np.uint16) for k in (0, 1)), features)
     data = TrainData.from_scene(scene, cache_dir=cache if streamed else None)
     if labels is None:
         return data
@@ -566,8 +574,10 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
         raise ValueError(f"config.eval.render: expected 'surface' or 'volume', got {how!r}")
     written = [_read_test_render(r.path("export", "renders"), name, test.height, test.width)
                for name in test.names]
-    todo = [i for i, pred in enumerate(written) if pred is None]  # export skipped, scaled,
-    traced = iter(())  # or files removed: trace those views here, two at a time (RENDER_THREADS)
+    # views the export skipped, scaled, or whose files were removed: traced here, two at a
+    # time (RENDER_THREADS), each put back in its place
+    todo = [i for i, pred in enumerate(written) if pred is None]
+    traced = iter(())
     if todo:
         render_fn = surface_render_fn(
             params, r.norm, r.config.field, thing, instance_class=_instance_class(r),

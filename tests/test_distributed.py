@@ -26,7 +26,10 @@ import json, sys, time
 t_start = time.time()
 process_id, port, workdir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 overrides = {"train.log_every": 2, "train.ckpt_every": 1000, "train.ckpt_every_s": 0.0,
-             "train.stage2_frozen": False}  # a fresh field: every branch trains
+             "train.stage2_frozen": False,  # a fresh field: every branch trains
+             # half the rays from the pixels with depth, class-balanced: the depth-pixel index
+             # and the label counts are summed over the processes' frames
+             "train.depth_ray_share": 0.5, "train.semantic_class_balance": 0.25}
 if process_id >= 0:
     overrides.update({"train.distributed": True, "train.devices": 0, "train.num_processes": 2,
                       "train.process_id": process_id,
@@ -50,6 +53,19 @@ shape = data.depth.shape
 data = data.with_labels(rng.integers(0, class_registry(config).num_classes + 1, shape),
                         rng.integers(0, 4, shape),
                         rng.normal(size=shape[:1] + (6, 8, int(config.field.feature_dim))))
+KINDS = ("rgb", "depth", "semantic", "instance")
+reads = {kind: set() for kind in KINDS}  # the frames each process reads, as a loader's would
+if process_id >= 0:
+    from panrecon_jax.data.scene import LazyFrames
+
+    def recorded(kind, stack):
+        def read(i):
+            reads[kind].add(i)
+            return stack[i]
+        return LazyFrames(range(NUM_FRAMES), read, stack.shape[1:], stack.dtype)
+
+    data = TrainData(**{k: recorded(k, getattr(data, k)) for k in KINDS}, K=data.K,
+                     c2w=data.c2w, names=data.names, features=data.features)
 out = {"process": jax.process_index(), "processes": jax.process_count(),
        "devices": jax.device_count()}
 for stage in (2,):  # a fresh labelled field
@@ -62,6 +78,7 @@ for stage in (2,):  # a fresh labelled field
     print(f"stage {stage}: {time.time() - t0:.1f} s", file=sys.stderr)
     out[f"params{stage}"] = [float(np.asarray(x, np.float64).sum())
                              for x in jax.tree.leaves(params)]
+out["frames_read"] = {kind: sorted(read) for kind, read in reads.items()}  # in training
 host = data.host_arrays(norm, thing_mask=class_registry(config).thing_mask())
 mesh = loop.parallel.ray_mesh(loop.parallel.num_devices(config))
 placed = loop.parallel.place(config, None, host, mesh)[1]
@@ -109,6 +126,10 @@ def test_two_processes_on_localhost_give_the_losses_of_one(tmp_path):
     assert one["processes"] == 1 and one["devices"] == 1
     # every process holds only its own block of frames: 15 frames padded to 2 x 8
     assert p0["frames_held"] == p1["frames_held"] == [8]
+    # and reads only those from its (lazy) stacks, the label checks and counts included
+    for kind in ("rgb", "depth", "semantic", "instance"):
+        assert p0["frames_read"][kind] == list(range(8)), kind
+        assert p1["frames_read"][kind] == list(range(8, NUM_FRAMES)), kind
     for stage in (2,):
         assert len(one[f"losses{stage}"]) == len(p0[f"losses{stage}"]) == STEPS // 2
         np.testing.assert_allclose(p0[f"losses{stage}"], one[f"losses{stage}"],

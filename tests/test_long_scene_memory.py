@@ -211,3 +211,61 @@ def test_observe_on_threads_equals_one_frame_at_a_time(monkeypatch):
     area = np.array([(labels[f].instance == m).sum()
                      for f, m in zip(obs.mask_frame, obs.mask_local)])
     assert np.all(np.bincount(obs.hit_mask, weights=obs.hit_count, minlength=len(area)) <= area)
+
+
+def test_lazy_train_data_reads_a_frame_only_when_used():
+    """TrainData.from_scene(lazy=True) keeps a loader's LazyFrames lazy (a multi-host run
+    reads only its own frames): nothing read until a frame is, depth cleaned on the read,
+    every frame and the draws' depth-pixel index equal to the eager TrainData's."""
+    from panrecon_jax.data.scene import LazyFrames
+    from panrecon_jax.train.batcher import TrainData
+
+    scene = toy_scene(toy_config())
+    n = scene.num_frames
+    depth = np.array(scene.depth, np.float32)
+    depth[1, :2] = np.nan  # a sensor's invalid returns: cleaned to 0 either way
+    depth[2, 3:5] = -1.0
+    read = []
+
+    def lazy(stack):
+        def reader(path):
+            read.append(int(path.name))
+            return stack[int(path.name)]
+        return LazyFrames([str(i) for i in range(n)], reader, stack.shape[1:], stack.dtype)
+
+    lazy_scene = dataclasses.replace(scene, rgb=lazy(np.asarray(scene.rgb)), depth=lazy(depth),
+                                     validate=False)
+    data = TrainData.from_scene(lazy_scene, [2, 0, 1], lazy=True)
+    assert not read and isinstance(data.rgb, LazyFrames) and isinstance(data.depth, LazyFrames)
+    eager = TrainData.from_scene(dataclasses.replace(scene, depth=depth, validate=False),
+                                 [2, 0, 1])
+    assert data.frame_gib == pytest.approx(eager.frame_gib)
+    np.testing.assert_array_equal(data.rgb[1:3], eager.rgb[1:3])
+    assert sorted(read) == [0, 1]  # frames 1 and 2 of the selection only
+    np.testing.assert_array_equal(np.asarray(data.depth), eager.depth)
+    assert np.isfinite(eager.depth).all() and (eager.depth >= 0).all()
+    np.testing.assert_array_equal(data.depth_pixels(), eager.depth_pixels())
+
+
+def test_a_multi_host_stage_twos_frames_and_labels_stay_lazy(tmp_path):
+    """stages._train_data with train.distributed: no frame or label read until a process
+    reads its own block (train/distributed.py places them)."""
+    from panrecon_jax.data.scene import LazyFrames
+
+    config = toy_config()
+    config.train.distributed = True
+    scene = toy_scene(config)
+    n, h, w = scene.depth.shape
+    read = []
+
+    def label(f):
+        read.append(f)
+        return np.stack([np.full((h, w), f % 3, np.uint16), np.full((h, w), f, np.uint16)])
+
+    data = stages._train_data(SimpleNamespace(config=config), scene, tmp_path,
+                              LazySequence(n, label), None)
+    assert not read and isinstance(data.semantic, LazyFrames)
+    np.testing.assert_array_equal(data.instance[1:3], [np.full((h, w), 1), np.full((h, w), 2)])
+    assert sorted(set(read)) == [1, 2]
+    np.testing.assert_array_equal(data.semantic[2], np.full((h, w), 2))
+    np.testing.assert_array_equal(np.asarray(data.rgb), np.asarray(scene.rgb))

@@ -11,6 +11,7 @@ one file at a time so a 5,000-frame scene loads in bounded memory.
 from __future__ import annotations
 
 import dataclasses
+import os
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -35,11 +36,12 @@ class FrameStack(Protocol):
 
 
 class LazyFrames:
-    """Frames read from files on demand; holds only the paths and a reader."""
+    """Frames read from files on demand; holds only the paths and a reader (paths may also
+    be other keys the reader takes, e.g. frame indices: those are kept as they are)."""
 
-    def __init__(self, paths: Sequence[str | Path], reader: Callable[[Path], np.ndarray],
+    def __init__(self, paths: Sequence, reader: Callable[[Any], np.ndarray],
                  frame_shape: tuple[int, ...], dtype):
-        self.paths = [Path(p) for p in paths]
+        self.paths = [Path(p) if isinstance(p, (str, os.PathLike)) else p for p in paths]
         self.reader = reader
         self.shape = (len(self.paths), *frame_shape)
         self.dtype = np.dtype(dtype)
@@ -66,6 +68,19 @@ class LazyFrames:
     def select(self, indices: Sequence[int]) -> "LazyFrames":
         return LazyFrames([self.paths[i] for i in indices], self.reader, self.shape[1:],
                           self.dtype)
+
+    def map_frames(self, fn: Callable[[np.ndarray], np.ndarray], dtype) -> "LazyFrames":
+        """The lazy stack of fn(frame) as `dtype` (fn keeps the frame's shape), read on demand."""
+        return LazyFrames(self.paths, lambda path: fn(self.reader(path)), self.shape[1:], dtype)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the whole stack once read (as an array's nbytes)."""
+        return int(np.prod(self.shape)) * self.dtype.itemsize
 
     def __array__(self, dtype=None, copy=None):
         out = self[:]

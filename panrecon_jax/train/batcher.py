@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from panrecon_jax.data.scene import LazyFrames, select_frames
 from panrecon_jax.field.rays import Rays, camera_rays
 from panrecon_jax.field.losses import class_weights
 from panrecon_jax.streaming import (checked_frames, frames_bincount, frames_max, release_pages,
@@ -68,10 +69,15 @@ class TrainData:
                                                          compare=False)  # depth_pixels' cache
 
     def __post_init__(self):
-        self.rgb = np.asanyarray(self.rgb)  # asany: a memmap stays one (no copy)
+        # asany: a memmap stays one (no copy); a loader's LazyFrames stays lazy (read on use:
+        # a multi-host run reads only its own frames, train/distributed.py)
+        self.rgb = self.rgb if isinstance(self.rgb, LazyFrames) else np.asanyarray(self.rgb)
         # a memmap (from_scene's cache_dir) was cleaned as it was written: not copied here
         mapped = isinstance(self.depth, np.memmap) and self.depth.dtype == np.float32
-        self.depth = self.depth if mapped else clean_depth(self.depth)
+        if isinstance(self.depth, LazyFrames):
+            self.depth = self.depth.map_frames(clean_depth, np.float32)
+        elif not mapped:
+            self.depth = clean_depth(self.depth)
         self.K = np.asarray(self.K, np.float64)
         self.c2w = np.asarray(self.c2w, np.float64)
         n = self.rgb.shape[0]
@@ -87,11 +93,12 @@ class TrainData:
         for name in ("semantic", "instance"):
             arr = getattr(self, name)
             if arr is not None:
-                arr = np.asanyarray(arr)
+                arr = arr if isinstance(arr, LazyFrames) else np.asanyarray(arr)
                 if arr.shape != self.depth.shape:
                     raise ValueError(f"TrainData.{name} must be [N, H, W] = {self.depth.shape}, "
                                      f"got {arr.shape}")
-                setattr(self, name, arr.astype(np.uint16, copy=False))
+                setattr(self, name, arr.map_frames(np.asarray, np.uint16)
+                        if isinstance(arr, LazyFrames) else arr.astype(np.uint16, copy=False))
         if self.features is not None:
             f = np.asanyarray(self.features)
             if f.ndim != 4 or f.shape[0] != n:
@@ -100,13 +107,17 @@ class TrainData:
             self.features = f.astype(np.float16, copy=False)
 
     @classmethod
-    def from_scene(cls, scene, indices=None, *, cache_dir: str | Path | None = None
-                   ) -> "TrainData":
+    def from_scene(cls, scene, indices=None, *, cache_dir: str | Path | None = None,
+                   lazy: bool = False) -> "TrainData":
         """The frames `indices` (default: all) of a Scene, read into memory, or with
         cache_dir streamed a frame at a time into cache_dir/rgb.npy, depth.npy and
-        memory-mapped from there (a long scene's frames are never all in memory)."""
+        memory-mapped from there (a long scene's frames are never all in memory), or with
+        lazy the loader's LazyFrames kept lazy (in-memory stacks are indexed as before)."""
         idx = np.arange(scene.num_frames) if indices is None else np.asarray(indices, np.int64)
         names = [scene.names[i] for i in idx]
+        if lazy:
+            return cls(rgb=select_frames(scene.rgb, idx), depth=select_frames(scene.depth, idx),
+                       K=scene.K[idx], c2w=scene.c2w[idx], names=names)
         if cache_dir is None:
             return cls(rgb=np.asarray(scene.rgb[idx]),
                        depth=np.asarray(scene.depth[idx], np.float32),
@@ -131,14 +142,46 @@ class TrainData:
         """int32 [M] flat indices into [N, H, W] of the pixels with depth, read a frame at a
         time (memory-mapped depth stays on disk); cached."""
         if self._depth_pixels is None:
-            n, h, w = self.depth.shape
-            if n * h * w >= 2**31:
-                raise ValueError(f"TrainData: {n} frames of {h}x{w} exceed int32 pixel indices")
-            parts = [np.flatnonzero(np.asarray(self.depth[k]) > 0).astype(np.int32) + k * h * w
-                     for k in range(n)]
-            release_pages(self.depth)
-            self._depth_pixels = np.concatenate(parts) if parts else np.zeros(0, np.int32)
+            self._depth_pixels = self._depth_pixels_in(0, self.num_frames)
         return self._depth_pixels
+
+    def _depth_pixels_in(self, start: int, stop: int) -> np.ndarray:
+        """depth_pixels of frames [start, stop) only (indices still into all N frames)."""
+        n, h, w = self.depth.shape
+        if n * h * w >= 2**31:
+            raise ValueError(f"TrainData: {n} frames of {h}x{w} exceed int32 pixel indices")
+        parts = [np.flatnonzero(np.asarray(self.depth[k]) > 0).astype(np.int32) + k * h * w
+                 for k in range(start, stop)]
+        release_pages(self.depth)
+        return np.concatenate(parts) if parts else np.zeros(0, np.int32)
+
+    def summary(self, frames: slice = slice(None), *, num_classes: int = 0,
+                counts: bool = False, depth_pixels: bool = False) -> "FrameSummary":
+        """What the checks and the draws read from the frames `frames` (default all): their
+        label id maxima, label pixels per class id (counts, at least num_classes long) and
+        pixels with depth (depth_pixels); a multi-host run sums those of its processes."""
+        start, stop, _ = frames.indices(self.num_frames)
+        whole = (start, stop) == (0, self.num_frames)
+
+        def part(stack):
+            if whole:
+                return stack
+            return stack.select(range(start, stop)) if isinstance(stack, LazyFrames) \
+                else stack[start:stop]
+
+        top_class = top_instance = 0
+        per_class = None
+        if self.has_labels:
+            if counts:
+                per_class = frames_bincount(part(self.semantic), minlength=num_classes)
+                top_class = int(np.flatnonzero(per_class).max(initial=0))
+            else:
+                top_class = frames_max(part(self.semantic))
+            top_instance = frames_max(part(self.instance))
+        pixels = None
+        if depth_pixels:
+            pixels = self.depth_pixels() if whole else self._depth_pixels_in(start, stop)
+        return FrameSummary(top_class, top_instance, per_class, pixels)
 
     @property
     def has_labels(self) -> bool:
@@ -163,25 +206,30 @@ class TrainData:
 
     def host_arrays(self, norm, *, thing_mask: np.ndarray | None = None,
                     num_instances: int | None = None, depth_pixels: bool = False,
-                    class_balance: tuple[float, float] | None = None) -> "DeviceData":
+                    class_balance: tuple[float, float] | None = None,
+                    summary: "FrameSummary | None" = None) -> "DeviceData":
         """The checked DeviceData as host numpy arrays (to_device's arguments), so a multi-host
         run can place each process's share of the frames itself (train/distributed.py).
         depth_pixels: also the flat indices of the pixels with depth (depth_ray_share > 0).
         class_balance: (power, max_weight) of the semantic loss's class weights from all
-        frames' label counts (field/losses.class_weights); None or power 0: no weights."""
-        counts = None  # label pixels per class id, read once for the check and the weights
+        frames' label counts (field/losses.class_weights); None or power 0: no weights.
+        summary: `self.summary(...)` of every frame, read once (default: read here), or
+        a multi-host run's sum of its processes' (distributed.frame_summary)."""
+        balanced = class_balance is not None and class_balance[0] > 0
+        if self.has_labels and thing_mask is None:
+            raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
+        if summary is None:
+            summary = self.summary(num_classes=0 if thing_mask is None else len(thing_mask),
+                                   counts=balanced and self.has_labels,
+                                   depth_pixels=depth_pixels)
+        counts = summary.counts if balanced else None  # label pixels per class id: weights
         if self.has_labels:
-            if thing_mask is None:
-                raise ValueError("TrainData.to_device: labels need the registry's thing_mask")
             thing_mask = np.asarray(thing_mask, bool)
-            if class_balance is not None and class_balance[0] > 0:
-                counts = frames_bincount(self.semantic, minlength=thing_mask.shape[0])
-            top = frames_max(self.semantic) if counts is None else \
-                int(np.flatnonzero(counts).max(initial=0))
+            top = summary.top_class
             if top >= thing_mask.shape[0]:
                 raise ValueError(f"TrainData.semantic has class id {top} but the registry has "
                                  f"only {thing_mask.shape[0] - 1} classes")
-            top_id = frames_max(self.instance) if num_instances is not None else 0
+            top_id = summary.top_instance
             if num_instances is not None and top_id >= num_instances:
                 raise ValueError(f"TrainData.instance has id {top_id} but the "
                                  f"field has {num_instances} instance slots (ids 0.."
@@ -195,7 +243,16 @@ class TrainData:
             scale=np.asarray(norm.scale, np.float32),
             semantic=self.semantic, instance=self.instance, features=self.features,
             is_thing=None if thing_mask is None else np.asarray(thing_mask),
-            depth_pixels=self.depth_pixels() if depth_pixels else None, class_weight=weight)
+            depth_pixels=summary.depth_pixels if depth_pixels else None, class_weight=weight)
+
+
+class FrameSummary(NamedTuple):
+    """What the label checks, the class weights and the depth-ray draw read from the frames."""
+
+    top_class: int  # the largest semantic id (0 without labels)
+    top_instance: int  # the largest instance id
+    counts: np.ndarray | None  # int64 [>= C + 1] labelled pixels per class id, or None
+    depth_pixels: np.ndarray | None  # int32 [M] flat [N, H, W] indices with depth, or None
 
 
 def depth_rays(config) -> int:

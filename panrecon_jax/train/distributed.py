@@ -3,8 +3,10 @@
 With `config.train.distributed` every process runs the one training program of train/step.py
 over a one-axis Mesh of all processes' devices (train/parallel.py). The train state is
 replicated; the per-frame pixel arrays (rgb, depth, labels, features) are padded to a
-multiple of the devices and sharded along frames, each process placing only its own share
-(`jax.make_array_from_process_local_data`). The step draws the batch with the key a single
+multiple of the devices and sharded along frames, each process reading and placing only its
+own share (`jax.make_array_from_process_local_data`; the frame stacks stay lazy until then,
+and what the checks and the draws need from all frames is summed over the processes:
+`frame_summary`). The step draws the batch with the key a single
 device would use and splits it along the rays, so each device renders and differentiates its
 share of the rays; fetching a ray's pixels from the frame shards moves only ray indices and
 the gathered values (local gathers and an all-reduce), never the frames. Hence the losses are
@@ -26,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from panrecon_jax.errors import UserInputError
+from panrecon_jax.train.batcher import FrameSummary
 
 # DeviceData fields with a leading frame axis that are sharded (K / c2w stay whole: small)
 FRAME_FIELDS = ("rgb", "depth", "semantic", "instance", "features")
@@ -136,6 +139,42 @@ def shard_frames(host, mesh: Mesh):
     return type(host)(**{k: place(k, v) for k, v in host._asdict().items()})
 
 
+def _gathered(x: np.ndarray) -> list[np.ndarray]:
+    """Every process's int32 1-D array x (of any length), in process order."""
+    from jax.experimental import multihost_utils
+
+    x = np.asarray(x, np.int32)
+    sizes = np.asarray(multihost_utils.process_allgather(np.array([x.size], np.int32)))[:, 0]
+    padded = np.zeros(int(sizes.max(initial=0)), np.int32)
+    padded[:x.size] = x
+    rows = np.asarray(multihost_utils.process_allgather(padded))
+    return [row[:size] for row, size in zip(rows, sizes)]
+
+
+def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
+    """data.summary(**kw) of all frames, each process reading only its own block (the frames
+    shard_frames places on its devices): the id maxima's max, the counts' sum and the depth
+    pixels of the blocks in frame order."""
+    n = data.num_frames
+    share = process_frames(n, mesh)
+    mine = data.summary(slice(share.start, min(share.stop, n)), **kw)
+    starts = [int(a[0]) for a in _gathered(np.array([min(share.start, n)]))]
+    order = np.argsort(starts, kind="stable")
+    tops = _gathered(np.array([mine.top_class, mine.top_instance]))
+    counts = None
+    if mine.counts is not None:
+        parts = _gathered(mine.counts)
+        counts = np.zeros(max(len(p) for p in parts), np.int64)
+        for p in parts:
+            counts[:len(p)] += p
+    pixels = None
+    if mine.depth_pixels is not None:
+        parts = _gathered(mine.depth_pixels)
+        pixels = np.concatenate([parts[i] for i in order]).astype(np.int32)
+    return FrameSummary(max(int(t[0]) for t in tops), max(int(t[1]) for t in tops), counts,
+                        pixels)
+
+
 def train_stage(config, stage: int) -> None:
     """Train `stage` (1 or 2) of config's run on every process; process 0 holds the workdir.
 
@@ -155,7 +194,7 @@ def train_stage(config, stage: int) -> None:
         with primary_first("scene norm"):  # process 0 writes scene_norm.json, the others read it
             norm = r.norm
         if stage == 1:
-            data = TrainData.from_scene(r.scene.select(r.split[0]))
+            data = TrainData.from_scene(r.scene.select(r.split[0]), lazy=True)  # own frames
             loop.train(r.config, 1, data, norm, r.path("stage1"), progress=is_primary())
         else:
             stages.run_stage2(r)

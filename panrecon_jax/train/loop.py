@@ -19,6 +19,7 @@ writes the metrics and checkpoints; the others wait for it at the resume and at 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import time
@@ -280,14 +281,22 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     if stage == 1:  # stage 1 never sees labels, whatever data carries
         data = dataclasses.replace(data, semantic=None, instance=None, features=None)
     n_depth = depth_rays(config)
-    if n_depth > 0 and not len(data.depth_pixels()):
+    balance = (float(config.train.semantic_class_balance),
+               float(config.train.semantic_class_weight_max))
+    thing_mask = registry.thing_mask() if stage == 2 else None
+    mesh = parallel.ray_mesh(parallel.num_devices(config))
+    # what the checks and the draws read from every frame (a multi-host process: its own)
+    summary_of = (functools.partial(distributed.frame_summary, data, mesh)
+                  if mesh is not None and bool(config.train.distributed) else data.summary)
+    summary = summary_of(num_classes=len(registry.thing_mask()),
+                         counts=balance[0] > 0 and data.has_labels, depth_pixels=n_depth > 0)
+    if n_depth > 0 and not len(summary.depth_pixels):
         raise ValueError(f"config.train.depth_ray_share={config.train.depth_ray_share} draws "
                          "rays from the pixels with depth, but no training frame has depth")
-    host_data = data.host_arrays(norm, thing_mask=registry.thing_mask() if stage == 2 else None,
+    host_data = data.host_arrays(norm, thing_mask=thing_mask,
                                  num_instances=int(config.field.max_instances),
-                                 depth_pixels=n_depth > 0,
-                                 class_balance=(float(config.train.semantic_class_balance),
-                                                float(config.train.semantic_class_weight_max)))
+                                 depth_pixels=n_depth > 0, class_balance=balance,
+                                 summary=summary)
     if host_data.class_weight is not None:
         log("  stage 2: semantic loss class weights " + ", ".join(
             f"{name} {w:.2f}" for name, w in zip(registry.names, host_data.class_weight[1:])))
@@ -312,7 +321,7 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     on_host = frames_on_host(config, data.frame_gib)
     state, device_data = parallel.place(config, state,
                                         host_data.without_frames() if on_host else host_data,
-                                        parallel.ray_mesh(parallel.num_devices(config)))
+                                        mesh)
     start = int(state.step)
     if start >= end:
         return state.params
