@@ -577,7 +577,7 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
     # views the export skipped, scaled, or whose files were removed: traced here, two at a
     # time (RENDER_THREADS), each put back in its place
     todo = [i for i, pred in enumerate(written) if pred is None]
-    traced = iter(())
+    traced = (pred for pred in ())
     if todo:
         render_fn = surface_render_fn(
             params, r.norm, r.config.field, thing, instance_class=_instance_class(r),
@@ -587,12 +587,13 @@ def _view_predictions(r, params, test, thing: np.ndarray, mesh=None) -> list[dic
                                                   test.height, test.width),
                               len(todo), workers=RENDER_THREADS)
     out = []
-    for pred in tqdm(written, desc="eval views", leave=False):
-        pred = next(traced) if pred is None else pred
-        if "semantic" in pred:
-            pred["semantic"], pred["instance"] = drop_small_segments(
-                pred["semantic"], pred["instance"], thing, share)
-        out.append(pred)
+    with contextlib.closing(traced):  # an error here cancels the traces not yet started
+        for pred in tqdm(written, desc="eval views", leave=False):
+            pred = next(traced) if pred is None else pred
+            if "semantic" in pred:
+                pred["semantic"], pred["instance"] = drop_small_segments(
+                    pred["semantic"], pred["instance"], thing, share)
+            out.append(pred)
     return out
 
 

@@ -27,9 +27,11 @@ t_start = time.time()
 process_id, port, workdir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 overrides = {"train.log_every": 2, "train.ckpt_every": 1000, "train.ckpt_every_s": 0.0,
              "train.stage2_frozen": False,  # a fresh field: every branch trains
-             # half the rays from the pixels with depth, class-balanced: the depth-pixel index
-             # and the label counts are summed over the processes' frames
-             "train.depth_ray_share": 0.5, "train.semantic_class_balance": 0.25}
+             # half the rays from the pixels with depth, class-balanced, a fresh field on the
+             # estimated ground plane: the depth-pixel index, the label counts and the plane's
+             # points come from each process's own frames, combined
+             "train.depth_ray_share": 0.5, "train.semantic_class_balance": 0.25,
+             "field.sdf_init": "ground_plane"}
 if process_id >= 0:
     overrides.update({"train.distributed": True, "train.devices": 0, "train.num_processes": 2,
                       "train.process_id": process_id,
@@ -79,6 +81,13 @@ for stage in (2,):  # a fresh labelled field
     out[f"params{stage}"] = [float(np.asarray(x, np.float64).sum())
                              for x in jax.tree.leaves(params)]
 out["frames_read"] = {kind: sorted(read) for kind, read in reads.items()}  # in training
+kw = dict(num_classes=len(class_registry(config).thing_mask()), counts=True, depth_pixels=True)
+mesh = loop.parallel.ray_mesh(loop.parallel.num_devices(config))
+summary = distributed.frame_summary(data, mesh, **kw) if process_id >= 0 else \
+    data.summary(**kw)
+out["summary"] = [summary.top_class, summary.top_instance, summary.counts.tolist(),
+                  len(summary.depth_pixels), summary.depth_pixels.tobytes().hex()[:4096],
+                  int(summary.depth_pixels.astype(np.int64).sum())]
 host = data.host_arrays(norm, thing_mask=class_registry(config).thing_mask())
 mesh = loop.parallel.ray_mesh(loop.parallel.num_devices(config))
 placed = loop.parallel.place(config, None, host, mesh)[1]
@@ -126,6 +135,8 @@ def test_two_processes_on_localhost_give_the_losses_of_one(tmp_path):
     assert one["processes"] == 1 and one["devices"] == 1
     # every process holds only its own block of frames: 15 frames padded to 2 x 8
     assert p0["frames_held"] == p1["frames_held"] == [8]
+    # what the checks and the draws need from all frames, summed over the processes' own
+    assert p0["summary"] == p1["summary"] == one["summary"]
     # and reads only those from its (lazy) stacks, the label checks and counts included
     for kind in ("rgb", "depth", "semantic", "instance"):
         assert p0["frames_read"][kind] == list(range(8)), kind
@@ -140,6 +151,18 @@ def test_two_processes_on_localhost_give_the_losses_of_one(tmp_path):
                                    rtol=1e-3, atol=1e-3)
         assert (tmp_path / "p0" / f"stage{stage}" / "ckpt" / "meta.json").is_file()
     assert not [p for p in (tmp_path / "p1").rglob("*") if p.is_file()]
+
+
+def test_gathered_words_keep_int64_and_float64_bit_for_bit():
+    """One process: the gather of 8-byte values through JAX's int32 (no x64) is exact."""
+    from panrecon_jax.train import distributed
+
+    counts = np.array([3_000_000_000, 5, 2**40 + 1], np.int64)  # past int32
+    (back,) = distributed._gathered_words(counts)
+    assert back.dtype == np.int64 and back.tolist() == counts.tolist()
+    rows = np.array([[0.1, -2.5e-17, 1e300]])
+    (flat,) = distributed._gathered_words(rows.reshape(-1))
+    assert flat.tobytes() == rows.tobytes()
 
 
 def test_distributed_refuses_a_late_start_and_a_part_of_the_devices():

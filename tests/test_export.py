@@ -2,7 +2,7 @@
 
 import json
 import re
-import time
+import threading
 
 import numpy as np
 import plyfile
@@ -199,19 +199,28 @@ def test_smooth_path_edge_cases():
         renders.smooth_path(np.full((2, 4, 4), np.nan), 3)
 
 
-def fake_render_fn(calls, slow_first: float = 0.0):
+def _fake_images(c2w, height, width):
+    yy, xx = np.mgrid[:height, :width]
+    sem = (xx * 6 // width).astype(np.int32)
+    ins = np.where(sem >= 4, 1 + yy * 3 // height, 0).astype(np.int32)
+    depth = 0.5 + xx / width * 3.0 + c2w[0, 3]
+    depth[0, 0] = 0.0
+    rgb = np.stack([xx / width, yy / height, np.full(xx.shape, 0.25)], -1)
+    return {"rgb": rgb, "depth": depth, "semantic": sem, "instance": ins}
+
+
+def fake_render_fn(calls, first_waits_for=None):
+    """A render fn that records its calls. first_waits_for (first pose, event, last pose):
+    the first pose's render waits until the last pose's has set the event, so with renders
+    running at once the first finishes last."""
     def render(K, c2w, height, width):
-        if slow_first and not calls:  # the first view finishes after the next ones
-            calls.append(None)
-            time.sleep(slow_first)
+        first, event, last = first_waits_for or (None, None, None)
+        if first is not None and np.allclose(c2w, first):
+            event.wait(timeout=10.0)
         calls.append((np.array(K), np.array(c2w), height, width))
-        yy, xx = np.mgrid[:height, :width]
-        sem = (xx * 6 // width).astype(np.int32)
-        ins = np.where(sem >= 4, 1 + yy * 3 // height, 0).astype(np.int32)
-        depth = 0.5 + xx / width * 3.0 + c2w[0, 3]
-        depth[0, 0] = 0.0
-        rgb = np.stack([xx / width, yy / height, np.full(xx.shape, 0.25)], -1)
-        return {"rgb": rgb, "depth": depth, "semantic": sem, "instance": ins}
+        if last is not None and np.allclose(c2w, last):
+            event.set()
+        return _fake_images(c2w, height, width)
     return render
 
 
@@ -219,9 +228,10 @@ def test_renders_written_with_sizes_and_dtypes(tmp_path):
     calls = []
     K = np.array([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
     keys = random_poses(np.random.default_rng(2), 3)
-    out = renders.write_renders(tmp_path / "renders", fake_render_fn(calls, slow_first=0.3),
-                                K, keys, 24, 32, CLASSES, names=["a", "b", "c"])
-    assert list(out) == ["a", "b", "c"] and len(calls) == 4  # the first call's marker + 3
+    waits = (keys[0], threading.Event(), keys[2])
+    out = renders.write_renders(tmp_path / "renders", fake_render_fn(calls, waits), K, keys,
+                                24, 32, CLASSES, names=["a", "b", "c"])
+    assert list(out) == ["a", "b", "c"] and len(calls) == 3
     np.testing.assert_allclose(calls[-1][1], keys[0])  # two at a time: view a finished last
     for name, pose in zip("abc", keys):  # and each view's files are its own pose's render
         expected = fake_render_fn([])(K, pose, 24, 32)["depth"]

@@ -326,4 +326,5 @@ def test_eval_traces_the_views_whose_export_renders_are_missing_in_their_place(s
     for k, (a, b) in enumerate(zip(written, mixed)):
         for key in ("semantic", "instance"):
             np.testing.assert_array_equal(a[key], b[key], err_msg=f"view {k} {key}")
-    assert len({written[k]["semantic"].tobytes() for k in range(len(written))}) > 1  # views differ
+    traced = [written[k]["semantic"].tobytes() for k in range(0, len(written), 2)]
+    assert len(set(traced)) == len(traced) > 1  # the traced views differ: a swap would show

@@ -37,9 +37,24 @@ def estimate_ground_plane(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, *,
     most points lie on (within `inlier_m`), then least squares on its inliers. The cameras'
     own -y is no substitute: a rig pitched 2 degrees tilts it 5 m over a 150 m drive.
     """
-    up = up_direction(c2w)
+    return fit_ground_plane(ground_points(depth, K, c2w, stride=stride), c2w,
+                            inlier_m=inlier_m, max_tilt_deg=max_tilt_deg, trials=trials,
+                            seed=seed)
+
+
+def ground_points(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, *,
+                  stride: int = 8) -> np.ndarray:
+    """float64 [M, 3] world points of every stride-th pixel with depth, frame after frame
+    (estimate_ground_plane's input; a multi-host run gathers its processes' in frame order)."""
     pts = [backproject(d, k, c, stride=stride) for d, k, c in zip(depth, K, c2w)]
-    pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def fit_ground_plane(pts: np.ndarray, c2w: np.ndarray, *, inlier_m: float = 0.05,
+                     max_tilt_deg: float = 25.0, trials: int = 256,
+                     seed: int = 0) -> tuple[float, ...]:
+    """estimate_ground_plane of the ground_points pts float [M, 3] m (c2w [N, 4, 4]: up)."""
+    up = up_direction(c2w)
     if len(pts) < 100:
         raise ValueError(f"only {len(pts)} depth points to estimate the ground plane from "
                          "(need >= 100); set field.ground_plane explicitly")

@@ -40,8 +40,9 @@ class LazyFrames:
     be other keys the reader takes, e.g. frame indices: those are kept as they are)."""
 
     def __init__(self, paths: Sequence, reader: Callable[[Any], np.ndarray],
-                 frame_shape: tuple[int, ...], dtype):
+                 frame_shape: tuple[int, ...], dtype, *, tag: str = ""):
         self.paths = [Path(p) if isinstance(p, (str, os.PathLike)) else p for p in paths]
+        self.tag = tag  # what map_frames applied last (so it is not applied again)
         self.reader = reader
         self.shape = (len(self.paths), *frame_shape)
         self.dtype = np.dtype(dtype)
@@ -52,7 +53,8 @@ class LazyFrames:
     def _read(self, i: int) -> np.ndarray:
         frame = np.asarray(self.reader(self.paths[i]))
         if frame.shape != self.shape[1:]:
-            raise ValueError(f"{self.paths[i]}: frame has shape {frame.shape}, "
+            where = self.paths[i] if isinstance(self.paths[i], Path) else f"frame {self.paths[i]}"
+            raise ValueError(f"{where}: frame has shape {frame.shape}, "
                              f"expected {self.shape[1:]} like the other frames")
         return frame.astype(self.dtype, copy=False)
 
@@ -67,11 +69,14 @@ class LazyFrames:
 
     def select(self, indices: Sequence[int]) -> "LazyFrames":
         return LazyFrames([self.paths[i] for i in indices], self.reader, self.shape[1:],
-                          self.dtype)
+                          self.dtype, tag=self.tag)
 
-    def map_frames(self, fn: Callable[[np.ndarray], np.ndarray], dtype) -> "LazyFrames":
-        """The lazy stack of fn(frame) as `dtype` (fn keeps the frame's shape), read on demand."""
-        return LazyFrames(self.paths, lambda path: fn(self.reader(path)), self.shape[1:], dtype)
+    def map_frames(self, fn: Callable[[np.ndarray], np.ndarray], dtype, *,
+                   tag: str = "") -> "LazyFrames":
+        """The lazy stack of fn(frame) as `dtype` (fn keeps the frame's shape), read on demand;
+        tag names fn for the caller (LazyFrames.tag)."""
+        return LazyFrames(self.paths, lambda path: fn(self.reader(path)), self.shape[1:], dtype,
+                          tag=tag)
 
     @property
     def ndim(self) -> int:

@@ -14,6 +14,7 @@ Files per view in the renders folder (docs/workdir.md):
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -174,9 +175,10 @@ def write_renders(folder: str | os.PathLike, render_fn: RenderFn, K: np.ndarray,
     # two views in flight: one view's NumPy (mesh raster, labels) runs beside the other's XLA
     rendered = threaded_map(lambda i: render_fn(K[i], c2w[i], int(height), int(width)),
                             len(c2w), workers=RENDER_THREADS)
-    for name, images in zip(names, rendered):
-        images = _check_render(name, images, int(height), int(width))
-        out[name] = write_view(folder, name, images, classes, depth_range=depth_range)
+    with contextlib.closing(rendered):  # an error here cancels the renders not yet started
+        for name, images in zip(names, rendered):
+            images = _check_render(name, images, int(height), int(width))
+            out[name] = write_view(folder, name, images, classes, depth_range=depth_range)
     return out
 
 

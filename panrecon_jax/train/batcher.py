@@ -74,8 +74,9 @@ class TrainData:
         self.rgb = self.rgb if isinstance(self.rgb, LazyFrames) else np.asanyarray(self.rgb)
         # a memmap (from_scene's cache_dir) was cleaned as it was written: not copied here
         mapped = isinstance(self.depth, np.memmap) and self.depth.dtype == np.float32
-        if isinstance(self.depth, LazyFrames):
-            self.depth = self.depth.map_frames(clean_depth, np.float32)
+        if isinstance(self.depth, LazyFrames):  # cleaned as each frame is read, once
+            if self.depth.tag != "clean_depth":
+                self.depth = self.depth.map_frames(clean_depth, np.float32, tag="clean_depth")
         elif not mapped:
             self.depth = clean_depth(self.depth)
         self.K = np.asarray(self.K, np.float64)
@@ -97,8 +98,11 @@ class TrainData:
                 if arr.shape != self.depth.shape:
                     raise ValueError(f"TrainData.{name} must be [N, H, W] = {self.depth.shape}, "
                                      f"got {arr.shape}")
-                setattr(self, name, arr.map_frames(np.asarray, np.uint16)
-                        if isinstance(arr, LazyFrames) else arr.astype(np.uint16, copy=False))
+                if not isinstance(arr, LazyFrames):
+                    arr = arr.astype(np.uint16, copy=False)
+                elif arr.dtype != np.uint16:
+                    arr = arr.map_frames(np.asarray, np.uint16)  # LazyFrames casts on the read
+                setattr(self, name, arr)
         if self.features is not None:
             f = np.asanyarray(self.features)
             if f.ndim != 4 or f.shape[0] != n:

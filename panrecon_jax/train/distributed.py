@@ -151,19 +151,43 @@ def _gathered(x: np.ndarray) -> list[np.ndarray]:
     return [row[:size] for row, size in zip(rows, sizes)]
 
 
+def own_frames(num_frames: int, mesh: Mesh) -> slice:
+    """process_frames without the padding frames: the frames of num_frames this process reads."""
+    share = process_frames(num_frames, mesh)
+    return slice(min(share.start, num_frames), min(share.stop, num_frames))
+
+
+def _gathered_words(x: np.ndarray) -> list[np.ndarray]:
+    """_gathered of a 1-D 8-byte array (int64, float64), bit for bit: sent as int32 words
+    (JAX without x64 would wrap int64 and round float64)."""
+    x = np.ascontiguousarray(x)
+    return [p.view(x.dtype) for p in _gathered(x.view(np.int32))]
+
+
+def gathered_rows(rows: np.ndarray, num_frames: int, mesh: Mesh) -> np.ndarray:
+    """float64 [M, k]: every process's rows (of its own_frames) in frame order, bit for bit."""
+    rows = np.ascontiguousarray(rows, np.float64)
+    parts = _gathered_words(rows.reshape(-1))
+    order = _block_order(num_frames, mesh)
+    return np.concatenate([parts[i] for i in order]).reshape(-1, rows.shape[1])
+
+
+def _block_order(num_frames: int, mesh: Mesh) -> np.ndarray:
+    """The processes in the order of their frame blocks."""
+    starts = [int(a[0]) for a in _gathered(np.array([own_frames(num_frames, mesh).start]))]
+    return np.argsort(starts, kind="stable")
+
+
 def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
     """data.summary(**kw) of all frames, each process reading only its own block (the frames
     shard_frames places on its devices): the id maxima's max, the counts' sum and the depth
     pixels of the blocks in frame order."""
-    n = data.num_frames
-    share = process_frames(n, mesh)
-    mine = data.summary(slice(share.start, min(share.stop, n)), **kw)
-    starts = [int(a[0]) for a in _gathered(np.array([min(share.start, n)]))]
-    order = np.argsort(starts, kind="stable")
+    mine = data.summary(own_frames(data.num_frames, mesh), **kw)
+    order = _block_order(data.num_frames, mesh)
     tops = _gathered(np.array([mine.top_class, mine.top_instance]))
     counts = None
     if mine.counts is not None:
-        parts = _gathered(mine.counts)
+        parts = _gathered_words(np.asarray(mine.counts, np.int64))
         counts = np.zeros(max(len(p) for p in parts), np.int64)
         for p in parts:
             counts[:len(p)] += p

@@ -35,6 +35,7 @@ from tqdm import tqdm
 from panrecon_jax import profiling, workdir as wd
 from panrecon_jax.config import class_registry
 from panrecon_jax.field.model import add_label_branches, has_labels, init_field
+from panrecon_jax.data.scene import LazyFrames
 from panrecon_jax.train import distributed, parallel
 from panrecon_jax.train.batcher import (TrainData, depth_rays, frames_on_host,
                                         sample_batch_host)
@@ -75,21 +76,28 @@ def builds_fresh_field(config, stage: int, init_params: dict | None) -> bool:
     return init_params is None or (stage == 2 and config.train.stage2_init == "scratch")
 
 
-def sdf_init_plane(config, data: TrainData, norm) -> tuple[float, ...] | None:
+def sdf_init_plane(config, data: TrainData, norm, mesh=None) -> tuple[float, ...] | None:
     """The normalised ground plane a fresh SDF starts as (config.field.sdf_init), or None.
 
     "sphere": None. "ground_plane": config.field.ground_plane (n_x, n_y, n_z, height_m in
-    world metres), or the plane estimated from data's depth when that is empty.
+    world metres), or the plane estimated from data's depth when that is empty (a multi-host
+    run over `mesh`: from every process's points of its own frames, the same plane).
     """
     mode = str(config.field.sdf_init)
     if mode == "sphere":
         return None
     if mode != "ground_plane":
         raise ValueError(f"config.field.sdf_init must be 'sphere' or 'ground_plane', got {mode!r}")
-    from panrecon_jax.data.ground import estimate_ground_plane, plane_to_normalized
+    from panrecon_jax.data.ground import (estimate_ground_plane, fit_ground_plane,
+                                          ground_points, plane_to_normalized)
 
     plane_m = tuple(config.field.ground_plane)
-    if not plane_m:
+    if not plane_m and mesh is not None and bool(config.train.distributed):
+        own = distributed.own_frames(data.num_frames, mesh)
+        pts = ground_points(data.depth[own], data.K[own], data.c2w[own])
+        plane_m = fit_ground_plane(distributed.gathered_rows(pts, data.num_frames, mesh),
+                                   data.c2w)
+    elif not plane_m:
         plane_m = estimate_ground_plane(data.depth, data.K, data.c2w)
     return plane_to_normalized(plane_m, norm.center, norm.scale)
 
@@ -311,7 +319,7 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
         log(f"  stage {stage}: resuming at step {last_ckpt[1]} from {last_ckpt[0]}")
     elif builds_fresh_field(config, stage, init_params):
         # the plane only shapes a fresh field's values (same shapes as the template above)
-        plane = sdf_init_plane(config, data, norm)
+        plane = sdf_init_plane(config, data, norm, mesh)
         if plane is not None:
             state = init_state(initial_params(config, stage, init_params=init_params,
                                               ground_plane=plane), optimizer, int(config.seed))
@@ -319,6 +327,10 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     # when distributed); the step splits the rays
     # long scenes: the frames stay on the host and each step's rays are gathered there
     on_host = frames_on_host(config, data.frame_gib)
+    if on_host and any(isinstance(a, LazyFrames) for a in (data.rgb, data.depth,
+                                                           data.semantic, data.instance)):
+        raise ValueError("TrainData with lazy frame stacks (a multi-host run's) cannot stay "
+                         "on the host: read them with TrainData.from_scene(cache_dir=...)")
     state, device_data = parallel.place(config, state,
                                         host_data.without_frames() if on_host else host_data,
                                         mesh)
