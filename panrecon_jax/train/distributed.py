@@ -183,7 +183,6 @@ def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
     shard_frames places on its devices): the id maxima's max, the counts' sum and the depth
     pixels of the blocks in frame order."""
     mine = data.summary(own_frames(data.num_frames, mesh), **kw)
-    order = _block_order(data.num_frames, mesh)
     tops = _gathered(np.array([mine.top_class, mine.top_instance]))
     counts = None
     if mine.counts is not None:
@@ -194,6 +193,7 @@ def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
     pixels = None
     if mine.depth_pixels is not None:
         parts = _gathered(mine.depth_pixels)
+        order = _block_order(data.num_frames, mesh)
         pixels = np.concatenate([parts[i] for i in order]).astype(np.int32)
     return FrameSummary(max(int(t[0]) for t in tops), max(int(t[1]) for t in tops), counts,
                         pixels)

@@ -92,7 +92,7 @@ def sdf_init_plane(config, data: TrainData, norm, mesh=None) -> tuple[float, ...
                                           ground_points, plane_to_normalized)
 
     plane_m = tuple(config.field.ground_plane)
-    if not plane_m and mesh is not None and bool(config.train.distributed):
+    if not plane_m and parallel.frames_split(config, mesh):
         own = distributed.own_frames(data.num_frames, mesh)
         pts = ground_points(data.depth[own], data.K[own], data.c2w[own])
         plane_m = fit_ground_plane(distributed.gathered_rows(pts, data.num_frames, mesh),
@@ -295,7 +295,7 @@ def train(config, stage: int, data: TrainData, norm, workdir_stage: str | Path, 
     mesh = parallel.ray_mesh(parallel.num_devices(config))
     # what the checks and the draws read from every frame (a multi-host process: its own)
     summary_of = (functools.partial(distributed.frame_summary, data, mesh)
-                  if mesh is not None and bool(config.train.distributed) else data.summary)
+                  if parallel.frames_split(config, mesh) else data.summary)
     summary = summary_of(num_classes=len(registry.thing_mask()),
                          counts=balance[0] > 0 and data.has_labels, depth_pixels=n_depth > 0)
     if n_depth > 0 and not len(summary.depth_pixels):

@@ -73,6 +73,12 @@ def shard_rays(tree, mesh: Mesh | None):
     return jax.lax.with_sharding_constraint(tree, jax.tree.map(spec, tree))
 
 
+def frames_split(config, mesh: Mesh | None) -> bool:
+    """Whether the frames are split over processes: config.train.distributed over a mesh
+    (each process then reads and places only its own block, train/distributed.py)."""
+    return mesh is not None and bool(config.train.distributed)
+
+
 def place(config, state, host_data, mesh: Mesh | None):
     """(state, DeviceData) where the step wants them; host_data: TrainData.host_arrays.
 
@@ -80,7 +86,7 @@ def place(config, state, host_data, mesh: Mesh | None):
     (config.train.distributed, several devices): the state replicated over every process's
     devices, the frames sharded along their frame axis (distributed.shard_frames).
     """
-    if mesh is not None and bool(config.train.distributed):
+    if frames_split(config, mesh):
         from panrecon_jax.train import distributed
 
         return distributed.replicate_global(state, mesh), distributed.shard_frames(host_data, mesh)
