@@ -29,7 +29,9 @@ def outdoor(c) -> None:
     c.train.stage2_frozen = True
     c.train.stage2_steps = 760
     # every sample's gradient: at the 16 heaviest (the room's default) street seed 0 ran
-    # 794 -> 660 s but its Chamfer-L1 went 14.4 -> 21.1 cm (Acc 9.5 -> 20.0; docs/method.md)
+    # 794 -> 660 s but its Chamfer-L1 went 14.4 -> 21.1 cm (Acc 9.5 -> 20.0): the colour head
+    # must train on the light samples that cross free space, their eikonal alone does not
+    # bring it back, and colour there costs what the gradient saves (docs/method.md)
     c.field.grad_samples = 0
     # LiDAR depth covers ~8 % of the pixels, so a uniform batch gave the depth and SDF losses
     # ~160 of its 2048 rays: half of each batch comes from the pixels with depth (street seed
