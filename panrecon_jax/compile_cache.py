@@ -24,19 +24,25 @@ CPUINFO = Path("/proc/cpuinfo")
 JAX_ENV = "JAX_COMPILATION_CACHE_DIR"
 
 
-def _cpu_description() -> str:
-    """The CPU's model name and feature flags (Linux), else what `platform` knows of it."""
-    model = flags = ""
+def cpuinfo_fields() -> dict[str, str]:
+    """The first processor's fields of /proc/cpuinfo ("model name", "cpu family", "flags",
+    ...); {} where there is none (not Linux). CPUs of one model name differ in family."""
+    fields: dict[str, str] = {}
     try:
         for line in CPUINFO.read_text(errors="replace").splitlines():
-            key, _, value = line.partition(":")
-            key = key.strip()
-            if key == "model name" and not model:
-                model = value.strip()
-            elif key in ("flags", "Features") and not flags:
-                flags = " ".join(sorted(value.split()))
+            key, sep, value = line.partition(":")
+            if sep and key.strip() not in fields:
+                fields[key.strip()] = value.strip()
     except OSError:
         pass
+    return fields
+
+
+def _cpu_description() -> str:
+    """The CPU's model name and feature flags (Linux), else what `platform` knows of it."""
+    fields = cpuinfo_fields()
+    model = fields.get("model name", "")
+    flags = " ".join(sorted((fields.get("flags") or fields.get("Features") or "").split()))
     return "|".join((platform.machine(), model or platform.processor(), flags))
 
 

@@ -87,6 +87,23 @@ def test_machines_with_other_cpu_features_get_other_folders(tmp_path, monkeypatc
     assert tags[0] == tags[1] != tags[2]  # the same flags in any order: the same machine
 
 
+def test_benchmarks_name_the_cpu_family_of_the_first_processor(tmp_path, monkeypatch):
+    """Two CPUs sold under one model name ("AMD EPYC") differ in family and in speed: the
+    benchmarks' machine record carries the first processor's family and model number."""
+    monkeypatch.syspath_prepend(str(REPO / "experiments"))
+    from machine_info import machine
+
+    info = tmp_path / "cpuinfo"
+    monkeypatch.setattr(compile_cache, "CPUINFO", info)
+    block = "processor\t: {n}\nmodel name\t: AMD EPYC\ncpu family\t: {fam}\nmodel\t\t: {mod}\n"
+    info.write_text(block.format(n=0, fam=26, mod=2) + "\n" + block.format(n=1, fam=25, mod=1))
+    record = machine()
+    assert (record["cpu"], record["cpu_family"], record["cpu_model_number"]) == ("AMD EPYC", "26", "2")
+    assert record["cpu_tag"] == compile_cache.machine_tag()
+    monkeypatch.setattr(compile_cache, "CPUINFO", tmp_path / "absent")
+    assert compile_cache.cpuinfo_fields() == {} and machine()["cpu_family"] == ""
+
+
 CHILD = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, {repo!r})
