@@ -168,14 +168,13 @@ def gathered_rows(rows: np.ndarray, num_frames: int, mesh: Mesh) -> np.ndarray:
     """float64 [M, k]: every process's rows (of its own_frames) in frame order, bit for bit."""
     rows = np.ascontiguousarray(rows, np.float64)
     parts = _gathered_words(rows.reshape(-1))
-    order = _block_order(num_frames, mesh)
-    return np.concatenate([parts[i] for i in order]).reshape(-1, rows.shape[1])
+    return _in_frame_order(parts, num_frames, mesh).reshape(-1, rows.shape[1])
 
 
-def _block_order(num_frames: int, mesh: Mesh) -> np.ndarray:
-    """The processes in the order of their frame blocks."""
+def _in_frame_order(parts: list[np.ndarray], num_frames: int, mesh: Mesh) -> np.ndarray:
+    """The processes' gathered parts (process order) concatenated in their frame blocks' order."""
     starts = [int(a[0]) for a in _gathered(np.array([own_frames(num_frames, mesh).start]))]
-    return np.argsort(starts, kind="stable")
+    return np.concatenate([parts[i] for i in np.argsort(starts, kind="stable")])
 
 
 def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
@@ -192,9 +191,8 @@ def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
             counts[:len(p)] += p
     pixels = None
     if mine.depth_pixels is not None:
-        parts = _gathered(mine.depth_pixels)
-        order = _block_order(data.num_frames, mesh)
-        pixels = np.concatenate([parts[i] for i in order]).astype(np.int32)
+        pixels = _in_frame_order(_gathered(mine.depth_pixels), data.num_frames,
+                                 mesh).astype(np.int32)
     return FrameSummary(max(int(t[0]) for t in tops), max(int(t[1]) for t in tops), counts,
                         pixels)
 

@@ -34,8 +34,8 @@ from tqdm import tqdm
 
 from panrecon_jax import profiling, workdir as wd
 from panrecon_jax.config import class_registry
-from panrecon_jax.field.model import add_label_branches, has_labels, init_field
 from panrecon_jax.data.scene import LazyFrames
+from panrecon_jax.field.model import add_label_branches, has_labels, init_field
 from panrecon_jax.train import distributed, parallel
 from panrecon_jax.train.batcher import (TrainData, depth_rays, frames_on_host,
                                         sample_batch_host)
