@@ -190,13 +190,21 @@ def bench_stage2(data, norm, *, steps: int) -> dict:
             "frozen_step_s": float(np.median(times[True]))}
 
 
+def _reference_step(data, norm, steps: int) -> dict:
+    return bench_step(load_config(str(CONFIGS / "base.py"), REFERENCE), data, norm, steps=steps)
+
+
+def run_reference_step(*, steps: int = 5) -> dict:
+    """bench_step of the reference configuration alone (benchmark.py --pairs)."""
+    return _reference_step(*box_room(), steps)
+
+
 def run_field_benchmarks(*, steps: int = 5) -> dict:
     """All field benchmark figures as a dict (see module docstring)."""
     data, norm = box_room()
     default = load_config(str(CONFIGS / "base.py"))
     out = bench_step(default, data, norm, steps=steps)
-    reference = bench_step(load_config(str(CONFIGS / "base.py"), REFERENCE), data, norm,
-                           steps=steps)
+    reference = _reference_step(data, norm, steps)
     options = {str(k): bench_step(load_config(str(CONFIGS / "base.py"),
                                              {**REFERENCE, "field.grad_samples": k}),
                                   data, norm, steps=steps) for k in GRAD_SAMPLES_OPTIONS}

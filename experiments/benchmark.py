@@ -3,6 +3,7 @@
   python experiments/benchmark.py --json                 # calibration, field, geometry, association
   python experiments/benchmark.py --json --run           # + the whole default run, per stage
   python experiments/benchmark.py --json --only=field    # field | geometry | association
+  python experiments/benchmark.py --json --only=field --pairs 4   # + paired reference ratios
 
 Machines differ (a 2-vCPU Xeon ran the same step 3-4x slower than a 2-core Zen 4), so the
 targets are ratios to the straightforward JAX step of the reference configuration
@@ -26,13 +27,18 @@ keys (train_samples_per_s, step_s, compile_s, matmul_gflops, flops_ratio, peak_r
 reference{...}) and geometry keys (mesh_extract_s_256, ...) top level; "association" (300k
 vertices, 300 frames at 640x480); with --run, "run" {total_s, stages {stage: s}, workdir}
 with an empty compilation cache (every program compiled), with --warm also "run_warm", the
-same run again in a fresh workdir with the cache the first filled.
+same run again in a fresh workdir with the cache the first filled; with --pairs N,
+"paired_reference" {runs [{order, calibration_step_s, reference_step_s, ratio}], ratio_median,
+ratio_min, ratio_max} and ratios.reference_step_paired (its median): the reference step and
+the calibration step timed back to back N times, in alternating order, so the machine's drift
+between the calibration and the field section does not enter the ratio.
 Without the calibration script the ratios are null and the JSON says why.
 """
 
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -51,6 +57,8 @@ SECTIONS = {
     "geometry": ("bench_geometry", "run_geometry_benchmarks", {"resolutions": (256,)}),
     "association": ("bench_association", "run_association_benchmark", {}),
 }
+REFERENCE_SECTION = "reference"  # the reference step alone: --pairs runs it, not --only
+SECTIONS[REFERENCE_SECTION] = ("bench_field", "run_reference_step", {})
 
 
 def section_env(allocator: str) -> dict:
@@ -98,6 +106,24 @@ def run_section(name: str, env: dict) -> dict:
         raise RuntimeError(f"benchmark section {name!r} failed (exit {proc.returncode}):\n"
                            f"{proc.stderr[-3000:]}")
     return {**json.loads(lines[-1][len("@@JSON@@"):]), "malloc_tuning": _tuning_of(proc.stdout)}
+
+
+def paired_reference(script: Path, env: dict, pairs: int) -> dict:
+    """The reference step against the calibration step in `pairs` back-to-back pairs, each
+    step in its own process, the order alternating (calibration first, then reference
+    first): a slow spell of a shared machine lands inside one pair, not between the two
+    numbers of a ratio (the sections' ratio compares steps minutes apart)."""
+    runs = []
+    for i in range(pairs):
+        order = ("calibration", "reference") if i % 2 == 0 else ("reference", "calibration")
+        step = {what: (run_calibration(script, env) if what == "calibration"
+                       else run_section(REFERENCE_SECTION, env))["step_s"] for what in order}
+        runs.append({"order": list(order), "calibration_step_s": step["calibration"],
+                     "reference_step_s": step["reference"],
+                     "ratio": step["calibration"] / step["reference"]})
+    ratio = [r["ratio"] for r in runs]
+    return {"runs": runs, "ratio_median": statistics.median(ratio), "ratio_min": min(ratio),
+            "ratio_max": max(ratio)}
 
 
 def run_calibration(script: Path, env: dict, *, tuned: bool = False) -> dict:
@@ -148,6 +174,8 @@ def ratios(result: dict, calibration: str = "calibration") -> dict:
         out["run_in_calibration_steps"] = result["run"]["total_s"] / cal
     if "run_warm" in result:
         out["warm_run_in_calibration_steps"] = result["run_warm"]["total_s"] / cal
+    if "paired_reference" in result:  # its own calibration steps, not `calibration`'s
+        out["reference_step_paired"] = result["paired_reference"]["ratio_median"]
     return out
 
 
@@ -163,6 +191,9 @@ def main() -> None:
                     "cache the first run filled (run_warm)")
     ap.add_argument("--run-workdir", default=None,
                     help="the run's workdir (default: a new temporary folder, removed after)")
+    ap.add_argument("--pairs", type=int, default=0,
+                    help="also time the reference step against the calibration step in this "
+                    "many back-to-back pairs (paired_reference; about a minute each)")
     ap.add_argument("--allocator", default="system", choices=("system", "untuned", "fast"))
     ap.add_argument("--calibration", default=str(CALIBRATION),
                     help="the straightforward step script (JSON line with step_s)")
@@ -170,9 +201,12 @@ def main() -> None:
                     "(after --)")
     a = ap.parse_args()
     names = [s.strip() for s in a.only.split(",") if s.strip()]
-    bad = [s for s in names if s not in SECTIONS]
+    bad = [s for s in names if s not in SECTIONS or s == REFERENCE_SECTION]
     if bad:
-        ap.error(f"unknown sections {bad}; choose from {list(SECTIONS)}")
+        ap.error(f"unknown sections {bad}; choose from "
+                 f"{[s for s in SECTIONS if s != REFERENCE_SECTION]}")
+    if a.pairs < 0:
+        ap.error(f"--pairs must be >= 0, got {a.pairs}")
     say = (lambda m: None) if a.json else (lambda m: print(m, file=sys.stderr, flush=True))
     if a.warm and not a.run:
         ap.error("--warm times the run again: it needs --run")
@@ -216,6 +250,9 @@ def main() -> None:
                 result["run_warm"] = run_default(env, Path(tmp) / "run_warm", a.overrides,
                                                  cache)
     calibrate()
+    if a.pairs and script.is_file():
+        say(f"{a.pairs} pairs of calibration and reference steps ...")
+        result["paired_reference"] = paired_reference(script, env, a.pairs)
 
     def mean_step(rs):
         return sum(r["step_s"] for r in rs) / len(rs)

@@ -80,6 +80,42 @@ def test_main_without_the_calibration_script_says_why_and_gives_no_ratios(tmp_pa
     assert out["machine"]["cores"] >= 1 and "cpu" in out["machine"]
 
 
+def test_pairs_time_the_reference_beside_the_calibration_in_alternating_order(tmp_path,
+                                                                           monkeypatch, capsys):
+    timeline = []  # what ran, in order; the machine slows down 10 % at every step
+    slow = iter(1.1 ** k for k in range(100))
+
+    def calibration(script, env, tuned=False):
+        timeline.append("calibration")
+        return {"step_s": 3.0 * next(slow)}
+
+    def section(name, env):
+        timeline.append(name)
+        return {"step_s": 1.0 * next(slow), "reference": {"step_s": 2.0}, "malloc_tuning": {}}
+
+    script = tmp_path / "step.py"
+    script.write_text("")
+    monkeypatch.setattr(bench, "run_calibration", calibration)
+    monkeypatch.setattr(bench, "run_section", section)
+    monkeypatch.setattr(sys, "argv", ["benchmark.py", "--json", "--only=field", "--pairs=3",
+                                      "--allocator=untuned", f"--calibration={script}"])
+    bench.main()
+    out = json.loads(capsys.readouterr().out)
+    pairs = timeline[3:]  # calibration, the field section, calibration, then the pairs
+    assert pairs == ["calibration", "reference", "reference", "calibration",
+                     "calibration", "reference"]
+    runs = out["paired_reference"]["runs"]
+    assert [r["order"][0] for r in runs] == ["calibration", "reference", "calibration"]
+    # each ratio compares neighbours: 3x, except the drift of the one step between them
+    assert [round(r["ratio"], 6) for r in runs] == [round(3 / 1.1, 6), round(3 * 1.1, 6),
+                                                    round(3 / 1.1, 6)]
+    assert out["ratios"]["reference_step_paired"] == pytest.approx(3 / 1.1)
+    assert out["paired_reference"]["ratio_max"] == pytest.approx(3.3)
+    with pytest.raises(SystemExit):  # the reference alone is --pairs' part, not a section
+        monkeypatch.setattr(sys, "argv", ["benchmark.py", "--only=reference"])
+        bench.main()
+
+
 def test_the_timed_run_compiles_into_the_cache_it_is_given_not_the_users(tmp_path, monkeypatch):
     seen = {}
 
