@@ -178,17 +178,14 @@ def run_stage(stage: str, work: Path, stride: int, batches: int) -> dict:
         extra["mesh_vertices"] = int(len(mesh.vertices))
         stages.run_association(r)
     elif stage in ("train", "in_memory"):
-        from panrecon_jax.association.store import load_association
+        from panrecon_jax.association.store import frame_maps
         from panrecon_jax.perception.stage import load_perception
         from panrecon_jax import workdir as wd
-        from panrecon_jax.streaming import LazySequence
         from panrecon_jax.train import loop
 
         scene = stages._train_scene(r)
-        frames = load_association(r.dir).associated
         _, features = load_perception(r.dir, scene.names, lazy=True)
-        labels = LazySequence(len(frames), lambda f: np.stack([frames[f].semantic,
-                                                               frames[f].instance]))
+        labels = (frame_maps(r.dir, "semantic"), frame_maps(r.dir, "instance"))
         if stage == "train":  # stage 2 as stages.run_stage2 trains it, for `batches` steps
             r.config.train.steps = batches
             r.config.train.stage2_frozen = False  # no stage-1 field here; the heavier step

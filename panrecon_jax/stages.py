@@ -40,9 +40,10 @@ def _scratch_dir(r, prefix: str):
 
 
 def _train_data(r, scene, cache: Path, labels=None, features=None):
-    """TrainData of scene's frames (+ stage 2's labels: a lazy sequence of [2, H, W]
-    semantic / instance maps): in memory, or, when they will stay on the host in training
-    (batcher.frames_on_host), streamed a frame at a time into memory-mapped files in cache."""
+    """TrainData of scene's frames (+ stage 2's labels: (semantic, instance), two lazy
+    sequences of [H, W] maps, each read only where its own map is used): in memory, or,
+    when they will stay on the host in training (batcher.frames_on_host), streamed a frame
+    at a time into memory-mapped files in cache."""
     from panrecon_jax.data.scene import LazyFrames
     from panrecon_jax.train.batcher import TrainData, frames_gib, frames_on_host, stack_frames
 
@@ -54,13 +55,14 @@ def _train_data(r, scene, cache: Path, labels=None, features=None):
         if labels is None:
             return data
         hw = (scene.height, scene.width)
-        return data.with_labels(*(LazyFrames(range(len(labels)), lambda i, k=k: labels[i][k],
-                                             hw, np.uint16) for k in (0, 1)), features)
+        return data.with_labels(*(LazyFrames(range(len(maps)), maps.__getitem__, hw, np.uint16)
+                                  for maps in labels), features)
     data = TrainData.from_scene(scene, cache_dir=cache if streamed else None)
     if labels is None:
         return data
-    both = stack_frames(len(labels), labels.__getitem__, np.uint16,
-                        cache / "labels.npy" if streamed else None)
+    semantic, instance = labels
+    both = stack_frames(len(semantic), lambda f: np.stack([semantic[f], instance[f]]),
+                        np.uint16, cache / "labels.npy" if streamed else None)
     return data.with_labels(both[:, 0], both[:, 1], features)
 
 
@@ -345,22 +347,18 @@ def _traced_hole_depth(r, scene, depth, holes: float):
 # ---- stage 2 ----------------------------------------------------------------------------
 def run_stage2(r) -> None:
     """The panoptic field: geometry, colour, semantics (+ distilled features), instances."""
-    from panrecon_jax.association.store import load_association
+    from panrecon_jax.association.store import frame_maps
     from panrecon_jax.perception.stage import load_perception
-    from panrecon_jax.streaming import LazySequence
     from panrecon_jax.train import loop
 
     scene = _train_scene(r)
-    assoc = load_association(r.dir)
     _, features = load_perception(r.dir, scene.names, lazy=True)  # features memory-mapped
     if features is not None and features.shape[-1] != int(r.config.field.feature_dim):
         raise ValueError(f"config.field.feature_dim={r.config.field.feature_dim} but perception "
                          f"wrote {features.shape[-1]}-d features "
                          f"(config.perception.features.pca_dim): set them equal")
     # thing pixels of dropped (unmatched) masks carry instance 0: the step puts no loss there
-    frames = assoc.associated  # lazy: one frame's PNGs read at a time into the stack
-    labels = LazySequence(len(frames), lambda f: np.stack([frames[f].semantic,
-                                                           frames[f].instance]))
+    labels = (frame_maps(r.dir, "semantic"), frame_maps(r.dir, "instance"))  # read lazily
     init = loop.load_params(r.config, 1, r.path("stage1")) \
         if r.config.train.stage2_init == "stage1" else None
     with _scratch_dir(r, ".frames_stage2_") as cache:

@@ -12,6 +12,7 @@ import trimesh
 
 import assoc_scenes as sc
 from panrecon_jax.association import associate, is_complete, load_association, save_association
+from panrecon_jax.association.store import frame_maps
 from panrecon_jax.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,6 +36,8 @@ def test_save_and_load_round_trip(tmp_path, method):
     assert not is_complete(tmp_path)
     with pytest.raises(FileNotFoundError, match="done.json"):
         load_association(tmp_path)
+    with pytest.raises(FileNotFoundError, match="done.json"):
+        frame_maps(tmp_path, "semantic")
     out = save_association(res, tmp_path)
     assert is_complete(tmp_path)
     back = load_association(tmp_path)
@@ -47,6 +50,13 @@ def test_save_and_load_round_trip(tmp_path, method):
         np.testing.assert_array_equal(a.semantic, b.semantic)
         np.testing.assert_array_equal(a.instance_score, b.instance_score)
         np.testing.assert_array_equal(ia, ib)
+    for kind in ("semantic", "instance"):  # one kind of map, read by itself (stage 2)
+        maps = frame_maps(tmp_path, kind)
+        assert len(maps) == len(res.associated)
+        for got, want in zip(maps, res.associated):
+            np.testing.assert_array_equal(got, getattr(want, kind))
+    with pytest.raises(ValueError, match="association maps are"):
+        frame_maps(tmp_path, "depth")
     assert (back.segment is None) == (method == "tracking")
     if method == "graph":
         np.testing.assert_array_equal(back.graph["positive"], res.graph["positive"])

@@ -82,7 +82,7 @@ def test_memory_mapped_frames_and_host_batches_equal_the_device_path(tmp_path):
     ins = rng.integers(0, 3, (n, h, w)).astype(np.uint16)
     feats = rng.normal(size=(n, 9, 12, 8)).astype(np.float16)
     np.save(tmp_path / "features.npy", feats)
-    labels = LazySequence(n, lambda f: np.stack([sem[f], ins[f]]))
+    labels = (LazySequence(n, sem.__getitem__), LazySequence(n, ins.__getitem__))
     # stage 2's training data as stages.py builds it: in memory, or streamed to the host
     in_memory = stages._train_data(SimpleNamespace(config=config), scene, tmp_path / "unused",
                                    labels, feats)
@@ -258,14 +258,15 @@ def test_a_multi_host_stage_twos_frames_and_labels_stay_lazy(tmp_path):
     n, h, w = scene.depth.shape
     read = []
 
-    def label(f):
-        read.append(f)
-        return np.stack([np.full((h, w), f % 3, np.uint16), np.full((h, w), f, np.uint16)])
+    def label_map(kind, f):
+        read.append((kind, f))
+        return np.full((h, w), f % 3 if kind == "semantic" else f, np.uint16)
 
-    data = stages._train_data(SimpleNamespace(config=config), scene, tmp_path,
-                              LazySequence(n, label), None)
+    maps = tuple(LazySequence(n, lambda f, k=k: label_map(k, f)) for k in ("semantic", "instance"))
+    data = stages._train_data(SimpleNamespace(config=config), scene, tmp_path, maps, None)
     assert not read and isinstance(data.semantic, LazyFrames)
     np.testing.assert_array_equal(data.instance[1:3], [np.full((h, w), 1), np.full((h, w), 2)])
-    assert sorted(set(read)) == [1, 2]
+    assert read == [("instance", 1), ("instance", 2)]  # only the maps asked for are decoded
     np.testing.assert_array_equal(data.semantic[2], np.full((h, w), 2))
+    assert read[2:] == [("semantic", 2)]
     np.testing.assert_array_equal(np.asarray(data.rgb), np.asarray(scene.rgb))

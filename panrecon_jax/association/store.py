@@ -81,13 +81,37 @@ def save_association(result: AssociationResult, workdir: str | os.PathLike) -> P
     return out
 
 
-def load_association(workdir: str | os.PathLike) -> AssociationResult:
-    """Read a complete association stage back (raises if done.json is missing); the frames'
-    labels and ignore masks are read when indexed (streaming.LazySequence)."""
+MAPS = ("semantic", "instance", "ignore")  # the per-frame PNG folders of the stage
+
+
+def _complete_stage(workdir: str | os.PathLike) -> Path:
+    """The stage's folder; raises if its done.json is missing."""
     out = stage_dir(workdir)
     if not is_complete(workdir):
         raise FileNotFoundError(f"{out / DONE}: association stage is not complete "
                                 "(run it, or it was interrupted)")
+    return out
+
+
+def _read_map(out: Path, what: str, f: int) -> np.ndarray:
+    return wd.read_image(out / what / f"{f:05d}.png", unchanged=True)
+
+
+def frame_maps(workdir: str | os.PathLike, what: str) -> LazySequence:
+    """One kind of the stage's per-frame maps (MAPS; uint16 [H, W], ignore uint8), each read
+    from its PNG when indexed: a reader of one kind decodes no other (stage 2's training
+    frames read the semantic and instance maps as two lazy stacks)."""
+    if what not in MAPS:
+        raise ValueError(f"association maps are {MAPS}, got {what!r}")
+    out = _complete_stage(workdir)
+    return LazySequence(int(wd.read_json(out / "meta.json")["frames"]),
+                        lambda f: _read_map(out, what, f))
+
+
+def load_association(workdir: str | os.PathLike) -> AssociationResult:
+    """Read a complete association stage back (raises if done.json is missing); the frames'
+    labels and ignore masks are read when indexed (streaming.LazySequence)."""
+    out = _complete_stage(workdir)
     meta = wd.read_json(out / "meta.json")
     v = wd.load_npz(out / "vertices.npz")
     scores = wd.load_npz(out / "scores.npz")["instance_score"]
@@ -97,14 +121,13 @@ def load_association(workdir: str | os.PathLike) -> AssociationResult:
                          f"{meta['frames']} frames x {cls.shape[0]} ids")
 
     def frame_labels(f: int) -> FrameLabels:
-        read = lambda what: wd.read_image(out / what / f"{f:05d}.png", unchanged=True)
-        return FrameLabels(semantic=read("semantic"), instance=read("instance"),
+        return FrameLabels(semantic=_read_map(out, "semantic", f),
+                           instance=_read_map(out, "instance", f),
                            instance_class=cls, instance_score=scores[f])
 
     frames = int(meta["frames"])  # read on access: a long scene's frames are never all held
     associated = LazySequence(frames, frame_labels)
-    ignore = LazySequence(frames, lambda f: wd.read_image(out / "ignore" / f"{f:05d}.png",
-                                                          unchanged=True) > 0)
+    ignore = LazySequence(frames, lambda f: _read_map(out, "ignore", f) > 0)
     sp = wd.load_npz(out / "superpoints.npz") if (out / "superpoints.npz").is_file() else None
     g = wd.load_npz(out / "graph.npz") if (out / "graph.npz").is_file() else None
     return AssociationResult(
