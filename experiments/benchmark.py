@@ -174,16 +174,17 @@ def ratios(result: dict, calibration: str = "calibration") -> dict:
         out["run_in_calibration_steps"] = result["run"]["total_s"] / cal
     if "run_warm" in result:
         out["warm_run_in_calibration_steps"] = result["run_warm"]["total_s"] / cal
-    if "paired_reference" in result:  # its own calibration steps, not `calibration`'s
-        out["reference_step_paired"] = result["paired_reference"]["ratio_median"]
+    if "ratio_median" in result.get("paired_reference", {}) and calibration == "calibration":  # the pairs' own
+        out["reference_step_paired"] = result["paired_reference"]["ratio_median"]  # glibc steps
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object only")
+    sections = [s for s in SECTIONS if s != REFERENCE_SECTION]
     ap.add_argument("--only", default="field,geometry,association",
-                    help="comma-separated sections: " + ", ".join(SECTIONS))
+                    help="comma-separated sections: " + ", ".join(sections))
     ap.add_argument("--run", action="store_true",
                     help="also time the whole default run (experiments/reconstruct.py)")
     ap.add_argument("--warm", action="store_true",
@@ -201,10 +202,11 @@ def main() -> None:
                     "(after --)")
     a = ap.parse_args()
     names = [s.strip() for s in a.only.split(",") if s.strip()]
-    bad = [s for s in names if s not in SECTIONS or s == REFERENCE_SECTION]
+    if REFERENCE_SECTION in names:
+        ap.error(f"{REFERENCE_SECTION!r} is timed by --pairs N, not as a section of --only")
+    bad = [s for s in names if s not in sections]
     if bad:
-        ap.error(f"unknown sections {bad}; choose from "
-                 f"{[s for s in SECTIONS if s != REFERENCE_SECTION]}")
+        ap.error(f"unknown sections {bad}; choose from {sections}")
     if a.pairs < 0:
         ap.error(f"--pairs must be >= 0, got {a.pairs}")
     say = (lambda m: None) if a.json else (lambda m: print(m, file=sys.stderr, flush=True))
@@ -253,6 +255,8 @@ def main() -> None:
     if a.pairs and script.is_file():
         say(f"{a.pairs} pairs of calibration and reference steps ...")
         result["paired_reference"] = paired_reference(script, env, a.pairs)
+    elif a.pairs:
+        result["paired_reference"] = {"note": f"{script} not found: no pairs"}
 
     def mean_step(rs):
         return sum(r["step_s"] for r in rs) / len(rs)

@@ -41,12 +41,14 @@ def _scratch_dir(r, prefix: str):
 
 def _train_data(r, scene, cache: Path, labels=None, features=None):
     """TrainData of scene's frames (+ stage 2's labels: (semantic, instance), two lazy
-    sequences of [H, W] maps, each read only where its own map is used): in memory, or,
-    when they will stay on the host in training (batcher.frames_on_host), streamed a frame
-    at a time into memory-mapped files in cache."""
+    sequences of [H, W] maps, so a multi-host process's lazy stacks decode a map only where
+    it is used): in memory, or, when they will stay on the host in training
+    (batcher.frames_on_host), streamed a frame at a time into memory-mapped files in cache."""
     from panrecon_jax.data.scene import LazyFrames
     from panrecon_jax.train.batcher import TrainData, frames_gib, frames_on_host, stack_frames
 
+    if labels is not None and (len(labels) != 2 or len(labels[0]) != len(labels[1])):
+        raise ValueError("stage 2's labels must be (semantic, instance) maps of as many frames")
     gib = frames_gib(scene.num_frames, scene.height, scene.width, labels=labels is not None,
                      features=features)
     streamed = frames_on_host(r.config, gib)

@@ -111,9 +111,23 @@ def test_pairs_time_the_reference_beside_the_calibration_in_alternating_order(tm
                                                     round(3 / 1.1, 6)]
     assert out["ratios"]["reference_step_paired"] == pytest.approx(3 / 1.1)
     assert out["paired_reference"]["ratio_max"] == pytest.approx(3.3)
+    monkeypatch.setattr(sys, "argv", ["benchmark.py", "--only=reference"])
     with pytest.raises(SystemExit):  # the reference alone is --pairs' part, not a section
-        monkeypatch.setattr(sys, "argv", ["benchmark.py", "--only=reference"])
         bench.main()
+    assert "timed by --pairs" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["benchmark.py", "--json", "--only=field", "--pairs=2",
+                                      f"--calibration={tmp_path / 'missing.py'}"])
+    bench.main()
+    out = json.loads(capsys.readouterr().out)
+    assert "not found" in out["paired_reference"]["note"]
+    assert "reference_step_paired" not in out["ratios"]
+
+
+def test_the_paired_ratio_is_not_carried_over_to_the_tuned_calibration():
+    result = {"calibration": {"step_s": 3.0}, "calibration_tuned": {"step_s": 2.0},
+              "reference": {"step_s": 1.0}, "paired_reference": {"ratio_median": 3.1}}
+    assert bench.ratios(result)["reference_step_paired"] == 3.1
+    assert "reference_step_paired" not in bench.ratios(result, "calibration_tuned")
 
 
 def test_the_timed_run_compiles_into_the_cache_it_is_given_not_the_users(tmp_path, monkeypatch):

@@ -269,4 +269,7 @@ def test_a_multi_host_stage_twos_frames_and_labels_stay_lazy(tmp_path):
     assert read == [("instance", 1), ("instance", 2)]  # only the maps asked for are decoded
     np.testing.assert_array_equal(data.semantic[2], np.full((h, w), 2))
     assert read[2:] == [("semantic", 2)]
+    with pytest.raises(ValueError, match="semantic, instance"):  # one sequence of stacks
+        stages._train_data(SimpleNamespace(config=config), scene, tmp_path,
+                           LazySequence(n, lambda f: np.zeros((2, h, w), np.uint16)), None)
     np.testing.assert_array_equal(np.asarray(data.rgb), np.asarray(scene.rgb))
