@@ -58,7 +58,7 @@ SECTIONS = {
     "association": ("bench_association", "run_association_benchmark", {}),
 }
 REFERENCE_SECTION = "reference"  # the reference step alone: --pairs runs it, not --only
-SECTIONS[REFERENCE_SECTION] = ("bench_field", "run_reference_step", {})
+REFERENCE_RUN = ("bench_field", "run_reference_step", {})
 
 
 def section_env(allocator: str) -> dict:
@@ -96,7 +96,7 @@ def _tuning_of(stdout: str) -> dict:
 def run_section(name: str, env: dict) -> dict:
     """Run one section's function in a fresh interpreter and parse its JSON (with the
     process's malloc_tuning)."""
-    module, fn, kwargs = SECTIONS[name]
+    module, fn, kwargs = REFERENCE_RUN if name == REFERENCE_SECTION else SECTIONS[name]
     code = (_tuned_prelude(HERE) + f"from {module} import {fn}\n"
             f"print('@@JSON@@' + json.dumps({fn}(**{kwargs!r})))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
@@ -174,17 +174,17 @@ def ratios(result: dict, calibration: str = "calibration") -> dict:
         out["run_in_calibration_steps"] = result["run"]["total_s"] / cal
     if "run_warm" in result:
         out["warm_run_in_calibration_steps"] = result["run_warm"]["total_s"] / cal
-    if "ratio_median" in result.get("paired_reference", {}) and calibration == "calibration":  # the pairs' own
-        out["reference_step_paired"] = result["paired_reference"]["ratio_median"]  # glibc steps
+    paired = result.get("paired_reference", {})
+    if "ratio_median" in paired and calibration == "calibration":  # against glibc-default steps
+        out["reference_step_paired"] = paired["ratio_median"]
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object only")
-    sections = [s for s in SECTIONS if s != REFERENCE_SECTION]
     ap.add_argument("--only", default="field,geometry,association",
-                    help="comma-separated sections: " + ", ".join(sections))
+                    help="comma-separated sections: " + ", ".join(SECTIONS))
     ap.add_argument("--run", action="store_true",
                     help="also time the whole default run (experiments/reconstruct.py)")
     ap.add_argument("--warm", action="store_true",
@@ -204,9 +204,9 @@ def main() -> None:
     names = [s.strip() for s in a.only.split(",") if s.strip()]
     if REFERENCE_SECTION in names:
         ap.error(f"{REFERENCE_SECTION!r} is timed by --pairs N, not as a section of --only")
-    bad = [s for s in names if s not in sections]
+    bad = [s for s in names if s not in SECTIONS]
     if bad:
-        ap.error(f"unknown sections {bad}; choose from {sections}")
+        ap.error(f"unknown sections {bad}; choose from {list(SECTIONS)}")
     if a.pairs < 0:
         ap.error(f"--pairs must be >= 0, got {a.pairs}")
     say = (lambda m: None) if a.json else (lambda m: print(m, file=sys.stderr, flush=True))
