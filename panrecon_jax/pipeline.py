@@ -77,18 +77,31 @@ class Run:
 
     @functools.cached_property
     def norm(self) -> SceneNorm:
+        """The scene box: stored, or made from the training frames' depth and stored."""
+        stored = self.stored_norm()
+        if stored is not None:
+            return stored
+        # the training frames alone bound the field: held-out views must not shape it
+        trim = float(self.config.data.box_trim_percent)
+        norm = self.scene.select(self.split[0]).normalization(trim=trim)
+        self.store_norm(norm)
+        return norm
+
+    def stored_norm(self) -> SceneNorm | None:
+        """scene_norm.json's box, or None when there is none (or it is unreadable: said)."""
         path = self.path("scene_norm.json")
         if path.exists():
             try:
                 return SceneNorm.from_json(wd.read_json(path))
             except (ValueError, KeyError, TypeError) as e:  # a pure function of the scene
                 self.log(f"  {path} is unreadable ({e}): recomputed from the scene")
-        # the training frames alone bound the field: held-out views must not shape it
-        trim = float(self.config.data.box_trim_percent)
-        norm = self.scene.select(self.split[0]).normalization(trim=trim)
-        wd.write_json(path, {**norm.to_json(), "scene_sha256": scene_fingerprint(self.scene),
-                             BOX_TRIM_KEY: trim})
-        return norm
+        return None
+
+    def store_norm(self, norm: SceneNorm) -> None:
+        """Write scene_norm.json: the box, the scene's fingerprint and the trim it was made with."""
+        wd.write_json(self.path("scene_norm.json"),
+                      {**norm.to_json(), "scene_sha256": scene_fingerprint(self.scene),
+                       BOX_TRIM_KEY: float(self.config.data.box_trim_percent)})
 
     # ---- stage bookkeeping -------------------------------------------------------------
     def marker(self, stage: str) -> Path:

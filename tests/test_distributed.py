@@ -92,6 +92,20 @@ host = data.host_arrays(norm, thing_mask=class_registry(config).thing_mask())
 mesh = loop.parallel.ray_mesh(loop.parallel.num_devices(config))
 placed = loop.parallel.place(config, None, host, mesh)[1]
 out["frames_held"] = [int(s.data.shape[0]) for s in placed.rgb.addressable_shards]
+# the scene box of the training frames: each process back-projects only its own frames' depth
+sub = scene.select(np.arange(NUM_FRAMES))
+box_reads = set()
+if process_id >= 0:
+    def read_depth(i):
+        box_reads.add(i)
+        return sub.depth[i]
+    box = distributed.scene_norm(LazyFrames(range(NUM_FRAMES), read_depth, sub.depth.shape[1:],
+                                            sub.depth.dtype), sub.K, sub.c2w, mesh, trim=0.05)
+else:
+    box = sub.normalization(trim=0.05)
+out["box"] = [float(v).hex() for v in np.concatenate([box.center, [box.scale], box.bounds_min,
+                                                      box.bounds_max])]
+out["box_frames_read"] = sorted(box_reads)
 print("@@" + json.dumps(out), flush=True)
 """.replace("NUM_FRAMES", str(NUM_FRAMES)).replace("STEPS", str(STEPS))
 
@@ -141,6 +155,10 @@ def test_two_processes_on_localhost_give_the_losses_of_one(tmp_path):
     for kind in ("rgb", "depth", "semantic", "instance"):
         assert p0["frames_read"][kind] == list(range(8)), kind
         assert p1["frames_read"][kind] == list(range(8, NUM_FRAMES)), kind
+    # the scene box from each process's own frames' depth: one process's box, bit for bit
+    assert p0["box"] == p1["box"] == one["box"]
+    assert p0["box_frames_read"] == list(range(8))
+    assert p1["box_frames_read"] == list(range(8, NUM_FRAMES))
     for stage in (2,):
         assert len(one[f"losses{stage}"]) == len(p0[f"losses{stage}"]) == STEPS // 2
         np.testing.assert_allclose(p0[f"losses{stage}"], one[f"losses{stage}"],
@@ -184,3 +202,32 @@ def test_distributed_refuses_a_late_start_and_a_part_of_the_devices():
     config = load_config("configs/smoke.py", {"train.distributed": False})
     distributed.initialize(config)  # off: nothing happens, this process is the only one
     assert distributed.is_primary()
+
+
+@pytest.mark.parametrize("trim", [0.0, 0.05, 2.5])
+def test_bounds_from_tails_are_numpys_percentiles_bit_for_bit(trim):
+    from panrecon_jax.train.distributed import bounds_from_tails, point_tails, tail_size
+
+    rng = np.random.default_rng(int(trim * 100))
+    for sizes in ([5000, 3000, 1], [0, 4000], [2500, 2500, 2500], [7, 0, 5]):
+        # ties (rounded values) and outliers, so the order statistics are not all distinct
+        parts = [np.round(rng.standard_cauchy((k, 3)) * 4.0, 1) for k in sizes]
+        every = np.concatenate(parts)
+        n = len(every)
+        m = tail_size(n, trim)
+        lows, highs = zip(*(point_tails(part, m) for part in parts))
+        lo, hi = bounds_from_tails(list(lows), list(highs), n, trim)
+        assert lo.tobytes() == np.percentile(every, trim, axis=0).tobytes(), sizes
+        assert hi.tobytes() == np.percentile(every, 100 - trim, axis=0).tobytes(), sizes
+        # each part sends at most m rows per end, whatever its size
+        assert all(len(a) <= m for a in lows + highs)
+
+
+def test_bounds_from_tails_refuses_a_point_set_its_tails_cover():
+    from panrecon_jax.train.distributed import bounds_from_tails, point_tails, tail_size
+
+    pts = np.arange(12.0).reshape(4, 3)
+    m = tail_size(4, 0.05)
+    low, high = point_tails(pts, m)
+    with pytest.raises(ValueError, match="gather them whole"):
+        bounds_from_tails([low], [high], 4, 0.05)

@@ -125,6 +125,30 @@ class SceneNorm:
                    np.asarray(d["bounds_min"], np.float64), np.asarray(d["bounds_max"], np.float64))
 
 
+def box_frames(num_frames: int, max_frames: int = 200) -> np.ndarray:
+    """int [<= max_frames]: the frames whose depth bounds a scene (evenly spread, sorted)."""
+    return np.unique(np.linspace(0, num_frames - 1,
+                                 min(num_frames, max_frames)).round().astype(int))
+
+
+def depth_points(depth: FrameStack, K: np.ndarray, c2w: np.ndarray, frames: Sequence[int], *,
+                 stride: int = 4) -> np.ndarray:
+    """World points float64 [M, 3] back-projected from depth [N, H, W] m of `frames` only."""
+    pts = [camera.backproject(depth[int(i)], K[i], c2w[i], stride=stride) for i in frames]
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def box_norm(lo: np.ndarray, hi: np.ndarray, c2w: np.ndarray, *, margin: float = 0.1) -> SceneNorm:
+    """The SceneNorm of points bounded by lo, hi float [3] m and the cameras c2w [N, 4, 4],
+    padded by `margin` of the longest side (a cube, so cells stay cubic in metres)."""
+    cams = np.asarray(c2w)[:, :3, 3]
+    lo = np.minimum(lo, cams.min(0))
+    hi = np.maximum(hi, cams.max(0))
+    center = (lo + hi) / 2
+    scale = float((hi - lo).max() / 2 * (1 + margin))
+    return SceneNorm(center, scale, lo, hi)
+
+
 @dataclasses.dataclass
 class Scene:
     """Posed RGB-D frames of one scene, with optional ground truth (see module docstring)."""
@@ -304,11 +328,8 @@ class Scene:
 
     def points(self, *, stride: int = 4, max_frames: int = 200) -> np.ndarray:
         """World points float64 [M, 3] back-projected from (a sample of) the depth maps."""
-        idx = np.unique(np.linspace(0, self.num_frames - 1,
-                                    min(self.num_frames, max_frames)).round().astype(int))
-        pts = [camera.backproject(self.depth[int(i)], self.K[i], self.c2w[i], stride=stride)
-               for i in idx]
-        return np.concatenate(pts) if pts else np.zeros((0, 3))
+        return depth_points(self.depth, self.K, self.c2w, box_frames(self.num_frames, max_frames),
+                            stride=stride)
 
     def normalization(self, *, margin: float = 0.1, stride: int = 4, max_frames: int = 200,
                       trim: float = 0.05) -> SceneNorm:
@@ -318,9 +339,4 @@ class Scene:
             raise ValueError(f"{self._where()}: no valid depth in any frame; cannot bound the scene")
         lo = np.percentile(pts, trim, axis=0)
         hi = np.percentile(pts, 100 - trim, axis=0)
-        cams = self.c2w[:, :3, 3]
-        lo = np.minimum(lo, cams.min(0))
-        hi = np.maximum(hi, cams.max(0))
-        center = (lo + hi) / 2
-        scale = float((hi - lo).max() / 2 * (1 + margin))
-        return SceneNorm(center, scale, lo, hi)
+        return box_norm(lo, hi, self.c2w, margin=margin)

@@ -27,6 +27,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from panrecon_jax.data.scene import SceneNorm, box_frames, box_norm, depth_points
 from panrecon_jax.errors import UserInputError
 from panrecon_jax.train.batcher import FrameSummary
 
@@ -197,6 +198,83 @@ def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
                         pixels)
 
 
+def tail_size(n: int, trim: float) -> int:
+    """Points per axis at each end of n that hold the `trim` % percentiles (with a margin of
+    one for the float rounding of NumPy's virtual index)."""
+    return min(int(np.ceil((n - 1) * trim / 100.0)) + 3, n)
+
+
+def point_tails(pts: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """(smallest, largest) float64 [min(m, M), 3]: each axis's m extreme values of pts [M, 3]."""
+    pts = np.asarray(pts, np.float64)
+    k = min(m, len(pts))
+    if k == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    low = np.partition(pts, k - 1, axis=0)[:k] if k < len(pts) else pts
+    high = np.partition(pts, len(pts) - k, axis=0)[len(pts) - k:] if k < len(pts) else pts
+    return low, high
+
+
+def bounds_from_tails(lows: list[np.ndarray], highs: list[np.ndarray], n: int,
+                      trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """np.percentile(all points, (trim, 100 - trim), axis=0), bit for bit, from each part's
+    point_tails(part, tail_size(n, trim)); n: the points of all parts together.
+
+    The percentiles read only order statistics within the m extreme values of each axis, so
+    they are those of n values made of the global m smallest, the global m largest and the
+    m-th smallest repeated between them (NumPy's own interpolation, so no formula of it is
+    copied here). Needs 2 m <= n; smaller point sets are gathered whole (scene_norm).
+    """
+    m = tail_size(n, trim)
+    if 2 * m > n:
+        raise ValueError(f"bounds_from_tails needs 2 x {m} <= {n} points; gather them whole")
+    low = np.sort(np.concatenate(lows), axis=0)[:m]
+    high = np.sort(np.concatenate(highs), axis=0)[-m:]
+    stand_in = np.concatenate([low, np.broadcast_to(low[-1], (n - 2 * m, 3)), high])
+    return np.percentile(stand_in, trim, axis=0), np.percentile(stand_in, 100 - trim, axis=0)
+
+
+def scene_norm(depth, K: np.ndarray, c2w: np.ndarray, mesh: Mesh, *, trim: float,
+               margin: float = 0.1, stride: int = 4, max_frames: int = 200) -> SceneNorm:
+    """Scene.normalization of these frames (depth [N, H, W] m, lazy or not), each process
+    back-projecting only the box's frames within its own block (own_frames); the processes
+    exchange each axis's extreme points, never the frames. Bit for bit one process's box."""
+    own = own_frames(len(c2w), mesh)
+    frames = [i for i in box_frames(len(c2w), max_frames) if own.start <= i < own.stop]
+    pts = depth_points(depth, K, c2w, frames, stride=stride)
+    n = int(sum(int(c[0]) for c in _gathered(np.array([len(pts)]))))
+    if n == 0:
+        raise UserInputError("no valid depth in any training frame; cannot bound the scene")
+    m = tail_size(n, trim)
+    if 2 * m > n:  # a handful of points: the percentiles of all of them
+        every = gathered_rows(pts, len(c2w), mesh)
+        lo, hi = np.percentile(every, trim, axis=0), np.percentile(every, 100 - trim, axis=0)
+    else:
+        low, high = point_tails(pts, m)
+        lows = [p.reshape(-1, 3) for p in _gathered_words(np.ascontiguousarray(low).reshape(-1))]
+        highs = [p.reshape(-1, 3)
+                 for p in _gathered_words(np.ascontiguousarray(high).reshape(-1))]
+        lo, hi = bounds_from_tails(lows, highs, n, trim)
+    return box_norm(lo, hi, c2w, margin=margin)
+
+
+def run_norm(r, mesh: Mesh) -> SceneNorm:
+    """r.norm (the stored scene box, or a new one process 0 writes), each process reading
+    only its own frames' depth when none is stored (scene_norm); the same on every process."""
+    stored = r.stored_norm()
+    if all(int(c[0]) == 0 for c in _gathered(np.array([stored is None]))):
+        r.norm = stored
+        return stored
+    train = r.scene.select(r.split[0])
+    norm = scene_norm(train.depth, train.K, train.c2w, mesh,
+                      trim=float(r.config.data.box_trim_percent))
+    if is_primary():
+        r.store_norm(norm)
+    barrier("scene norm written")
+    r.norm = norm
+    return norm
+
+
 def train_stage(config, stage: int) -> None:
     """Train `stage` (1 or 2) of config's run on every process; process 0 holds the workdir.
 
@@ -207,14 +285,13 @@ def train_stage(config, stage: int) -> None:
         raise UserInputError(f"--stage must be 1 or 2, got {stage}")
     initialize(config)
     from panrecon_jax import pipeline, stages
-    from panrecon_jax.train import loop
+    from panrecon_jax.train import loop, parallel
     from panrecon_jax.train.batcher import TrainData
     from panrecon_jax.workdir_lock import WorkdirLock
 
     r = pipeline.checked_run(config, log=print if is_primary() else (lambda line: None))
     with WorkdirLock(r.dir) if is_primary() else contextlib.nullcontext():
-        with primary_first("scene norm"):  # process 0 writes scene_norm.json, the others read it
-            norm = r.norm
+        norm = run_norm(r, parallel.ray_mesh(parallel.num_devices(r.config)))
         if stage == 1:
             data = TrainData.from_scene(r.scene.select(r.split[0]), lazy=True)  # own frames
             loop.train(r.config, 1, data, norm, r.path("stage1"), progress=is_primary())
