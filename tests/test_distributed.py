@@ -204,7 +204,7 @@ def test_distributed_refuses_a_late_start_and_a_part_of_the_devices():
     assert distributed.is_primary()
 
 
-@pytest.mark.parametrize("trim", [0.0, 0.05, 2.5])
+@pytest.mark.parametrize("trim", [0.0, 0.05, 2.5, 49.0])
 def test_bounds_from_tails_are_numpys_percentiles_bit_for_bit(trim):
     from panrecon_jax.train.distributed import bounds_from_tails, point_tails, tail_size
 
@@ -212,9 +212,12 @@ def test_bounds_from_tails_are_numpys_percentiles_bit_for_bit(trim):
     for sizes in ([5000, 3000, 1], [0, 4000], [2500, 2500, 2500], [7, 0, 5]):
         # ties (rounded values) and outliers, so the order statistics are not all distinct
         parts = [np.round(rng.standard_cauchy((k, 3)) * 4.0, 1) for k in sizes]
+        parts = [p + 0.0 for p in parts]  # as depth_points gives them: no -0.0
         every = np.concatenate(parts)
         n = len(every)
         m = tail_size(n, trim)
+        if 2 * m > n:  # scene_norm gathers such sets whole (the test below)
+            continue
         lows, highs = zip(*(point_tails(part, m) for part in parts))
         lo, hi = bounds_from_tails(list(lows), list(highs), n, trim)
         assert lo.tobytes() == np.percentile(every, trim, axis=0).tobytes(), sizes
@@ -231,3 +234,37 @@ def test_bounds_from_tails_refuses_a_point_set_its_tails_cover():
     low, high = point_tails(pts, m)
     with pytest.raises(ValueError, match="gather them whole"):
         bounds_from_tails([low], [high], 4, 0.05)
+
+
+@pytest.mark.parametrize("valid", [None, 3])
+def test_scene_norm_of_one_process_is_the_scenes_box_bit_for_bit(valid):
+    """scene_norm on one process (the whole block its own): Scene.normalization's box, also
+    when a handful of depth pixels is all there is (the points gathered whole)."""
+    from panrecon_jax.data.scene import Scene
+    from panrecon_jax.train import distributed, parallel
+
+    rng = np.random.default_rng(1)
+    n, h, w = 6, 24, 32
+    depth = rng.uniform(0.5, 4.0, (n, h, w)).astype(np.float32)
+    if valid is not None:  # only `valid` pixels on the stride-4 lattice have depth
+        keep = np.zeros_like(depth, bool)
+        keep[:valid, 0, 0] = True
+        depth = np.where(keep, depth, 0.0).astype(np.float32)
+    K = np.array([[30.0, 0, w / 2], [0, 30.0, h / 2], [0, 0, 1]])
+    c2w = np.repeat(np.eye(4)[None], n, axis=0)
+    c2w[:, :3, 3] = rng.normal(size=(n, 3))
+    import contextlib
+
+    empty = pytest.warns(UserWarning, match="no valid depth") if valid else contextlib.nullcontext()
+    with empty:  # the frames past `valid` have no depth at all
+        scene = Scene(rgb=np.zeros((n, h, w, 3), np.uint8), depth=depth,
+                      K=np.repeat(K[None], n, 0), c2w=c2w, names=[f"f{i}" for i in range(n)])
+    import jax
+    from jax.sharding import Mesh
+
+    for mesh in (parallel.ray_mesh(1), Mesh(np.asarray(jax.devices()[:1]), (parallel.AXIS,))):
+        for trim in (0.0, 0.05, 10.0):
+            got = distributed.scene_norm(scene.depth, scene.K, scene.c2w, mesh, trim=trim)
+            want = scene.normalization(trim=trim)
+            assert (distributed._norm_values(got).tobytes()
+                    == distributed._norm_values(want).tobytes()), (mesh, trim)

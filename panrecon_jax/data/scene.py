@@ -135,7 +135,13 @@ def depth_points(depth: FrameStack, K: np.ndarray, c2w: np.ndarray, frames: Sequ
                  stride: int = 4) -> np.ndarray:
     """World points float64 [M, 3] back-projected from depth [N, H, W] m of `frames` only."""
     pts = [camera.backproject(depth[int(i)], K[i], c2w[i], stride=stride) for i in frames]
-    return np.concatenate(pts) if pts else np.zeros((0, 3))
+    # + 0.0: no -0.0, whose order against +0.0 a sort may pick either way (bit-exact boxes)
+    return np.concatenate(pts) + 0.0 if pts else np.zeros((0, 3))
+
+
+def trimmed_bounds(pts: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """float64 [3] each: the `trim` and 100 - `trim` percentiles of pts [M, 3] m per axis."""
+    return np.percentile(pts, trim, axis=0), np.percentile(pts, 100 - trim, axis=0)
 
 
 def box_norm(lo: np.ndarray, hi: np.ndarray, c2w: np.ndarray, *, margin: float = 0.1) -> SceneNorm:
@@ -337,6 +343,4 @@ class Scene:
         pts = self.points(stride=stride, max_frames=max_frames)
         if len(pts) == 0:
             raise ValueError(f"{self._where()}: no valid depth in any frame; cannot bound the scene")
-        lo = np.percentile(pts, trim, axis=0)
-        hi = np.percentile(pts, 100 - trim, axis=0)
-        return box_norm(lo, hi, self.c2w, margin=margin)
+        return box_norm(*trimmed_bounds(pts, trim), self.c2w, margin=margin)

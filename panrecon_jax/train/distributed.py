@@ -27,7 +27,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from panrecon_jax.data.scene import SceneNorm, box_frames, box_norm, depth_points
+from panrecon_jax.data.scene import (SceneNorm, box_frames, box_norm, depth_points,
+                                     trimmed_bounds)
 from panrecon_jax.errors import UserInputError
 from panrecon_jax.train.batcher import FrameSummary
 
@@ -199,8 +200,8 @@ def frame_summary(data, mesh: Mesh, **kw) -> FrameSummary:
 
 
 def tail_size(n: int, trim: float) -> int:
-    """Points per axis at each end of n that hold the `trim` % percentiles (with a margin of
-    one for the float rounding of NumPy's virtual index)."""
+    """Points per axis at each end of n that hold the `trim` % percentiles: NumPy reads the
+    two order statistics around (n - 1) trim / 100, plus one spare for its float rounding."""
     return min(int(np.ceil((n - 1) * trim / 100.0)) + 3, n)
 
 
@@ -208,17 +209,16 @@ def point_tails(pts: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     """(smallest, largest) float64 [min(m, M), 3]: each axis's m extreme values of pts [M, 3]."""
     pts = np.asarray(pts, np.float64)
     k = min(m, len(pts))
-    if k == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    low = np.partition(pts, k - 1, axis=0)[:k] if k < len(pts) else pts
-    high = np.partition(pts, len(pts) - k, axis=0)[len(pts) - k:] if k < len(pts) else pts
-    return low, high
+    if k == len(pts):
+        return pts, pts
+    return (np.partition(pts, k - 1, axis=0)[:k],
+            np.partition(pts, len(pts) - k, axis=0)[len(pts) - k:])
 
 
 def bounds_from_tails(lows: list[np.ndarray], highs: list[np.ndarray], n: int,
                       trim: float) -> tuple[np.ndarray, np.ndarray]:
-    """np.percentile(all points, (trim, 100 - trim), axis=0), bit for bit, from each part's
-    point_tails(part, tail_size(n, trim)); n: the points of all parts together.
+    """trimmed_bounds(all points, trim), bit for bit, from each part's point_tails(part,
+    tail_size(n, trim)); n: the points of all parts together.
 
     The percentiles read only order statistics within the m extreme values of each axis, so
     they are those of n values made of the global m smallest, the global m largest and the
@@ -230,47 +230,62 @@ def bounds_from_tails(lows: list[np.ndarray], highs: list[np.ndarray], n: int,
         raise ValueError(f"bounds_from_tails needs 2 x {m} <= {n} points; gather them whole")
     low = np.sort(np.concatenate(lows), axis=0)[:m]
     high = np.sort(np.concatenate(highs), axis=0)[-m:]
-    stand_in = np.concatenate([low, np.broadcast_to(low[-1], (n - 2 * m, 3)), high])
-    return np.percentile(stand_in, trim, axis=0), np.percentile(stand_in, 100 - trim, axis=0)
+    return trimmed_bounds(np.concatenate([low, np.broadcast_to(low[-1], (n - 2 * m, 3)), high]),
+                          trim)
 
 
-def scene_norm(depth, K: np.ndarray, c2w: np.ndarray, mesh: Mesh, *, trim: float,
+def scene_norm(depth, K: np.ndarray, c2w: np.ndarray, mesh: Mesh | None, *, trim: float,
                margin: float = 0.1, stride: int = 4, max_frames: int = 200) -> SceneNorm:
     """Scene.normalization of these frames (depth [N, H, W] m, lazy or not), each process
-    back-projecting only the box's frames within its own block (own_frames); the processes
-    exchange each axis's extreme points, never the frames. Bit for bit one process's box."""
-    own = own_frames(len(c2w), mesh)
+    back-projecting only the box's frames within its own block (own_frames; mesh None: one
+    device, every frame); the processes exchange each axis's extreme points, never the
+    frames. Bit for bit one process's box."""
+    own = slice(0, len(c2w)) if mesh is None else own_frames(len(c2w), mesh)
     frames = [i for i in box_frames(len(c2w), max_frames) if own.start <= i < own.stop]
     pts = depth_points(depth, K, c2w, frames, stride=stride)
     n = int(sum(int(c[0]) for c in _gathered(np.array([len(pts)]))))
     if n == 0:
-        raise UserInputError("no valid depth in any training frame; cannot bound the scene")
+        raise UserInputError("no valid depth in any training frame of any process; cannot "
+                             "bound the scene")
     m = tail_size(n, trim)
-    if 2 * m > n:  # a handful of points: the percentiles of all of them
-        every = gathered_rows(pts, len(c2w), mesh)
-        lo, hi = np.percentile(every, trim, axis=0), np.percentile(every, 100 - trim, axis=0)
+    if 2 * m > n:  # a handful of points: the percentiles of all of them (in any order)
+        lo, hi = trimmed_bounds(np.concatenate(_gathered_points(pts)), trim)
     else:
         low, high = point_tails(pts, m)
-        lows = [p.reshape(-1, 3) for p in _gathered_words(np.ascontiguousarray(low).reshape(-1))]
-        highs = [p.reshape(-1, 3)
-                 for p in _gathered_words(np.ascontiguousarray(high).reshape(-1))]
-        lo, hi = bounds_from_tails(lows, highs, n, trim)
+        lo, hi = bounds_from_tails(_gathered_points(low), _gathered_points(high), n, trim)
     return box_norm(lo, hi, c2w, margin=margin)
 
 
-def run_norm(r, mesh: Mesh) -> SceneNorm:
+def _gathered_points(pts: np.ndarray) -> list[np.ndarray]:
+    """Every process's float64 [M_p, 3] points, bit for bit, in process order."""
+    return [p.reshape(-1, 3) for p in _gathered_words(np.asarray(pts, np.float64).reshape(-1))]
+
+
+def _norm_values(norm: SceneNorm | None) -> np.ndarray:
+    """float64 [10]: center, scale, bounds (NaN for no box), to compare processes' boxes."""
+    if norm is None:
+        return np.full(10, np.nan)
+    return np.concatenate([norm.center, [norm.scale], norm.bounds_min, norm.bounds_max])
+
+
+def run_norm(r, mesh: Mesh | None) -> SceneNorm:
     """r.norm (the stored scene box, or a new one process 0 writes), each process reading
     only its own frames' depth when none is stored (scene_norm); the same on every process."""
     stored = r.stored_norm()
-    if all(int(c[0]) == 0 for c in _gathered(np.array([stored is None]))):
-        r.norm = stored
-        return stored
-    train = r.scene.select(r.split[0])
-    norm = scene_norm(train.depth, train.K, train.c2w, mesh,
-                      trim=float(r.config.data.box_trim_percent))
-    if is_primary():
-        r.store_norm(norm)
-    barrier("scene norm written")
+    boxes = _gathered_words(_norm_values(stored))
+    if all(np.isnan(b).all() for b in boxes):  # no process found one: make it together
+        train = r.scene.select(r.split[0])
+        norm = scene_norm(train.depth, train.K, train.c2w, mesh,
+                          trim=float(r.config.data.box_trim_percent))
+        if is_primary():
+            r.store_norm(norm)
+        barrier("scene norm written")
+    elif any(b.tobytes() != boxes[0].tobytes() for b in boxes):
+        raise UserInputError(
+            f"{r.path('scene_norm.json')} is not the same file for every process (or missing "
+            "for some): the workdir must be one folder shared by all hosts")
+    else:
+        norm = stored
     r.norm = norm
     return norm
 
