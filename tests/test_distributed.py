@@ -103,8 +103,7 @@ if process_id >= 0:
                                             sub.depth.dtype), sub.K, sub.c2w, mesh, trim=0.05)
 else:
     box = sub.normalization(trim=0.05)
-out["box"] = [float(v).hex() for v in np.concatenate([box.center, [box.scale], box.bounds_min,
-                                                      box.bounds_max])]
+out["box"] = [float(v).hex() for v in distributed._norm_values(box)]
 out["box_frames_read"] = sorted(box_reads)
 print("@@" + json.dumps(out), flush=True)
 """.replace("NUM_FRAMES", str(NUM_FRAMES)).replace("STEPS", str(STEPS))

@@ -166,11 +166,16 @@ def _gathered_words(x: np.ndarray) -> list[np.ndarray]:
     return [p.view(x.dtype) for p in _gathered(x.view(np.int32))]
 
 
+def _gathered_row_blocks(rows: np.ndarray) -> list[np.ndarray]:
+    """Every process's float64 rows [M_p, k] (k the same everywhere), bit for bit, in
+    process order."""
+    rows = np.ascontiguousarray(rows, np.float64)
+    return [p.reshape(-1, rows.shape[1]) for p in _gathered_words(rows.reshape(-1))]
+
+
 def gathered_rows(rows: np.ndarray, num_frames: int, mesh: Mesh) -> np.ndarray:
     """float64 [M, k]: every process's rows (of its own_frames) in frame order, bit for bit."""
-    rows = np.ascontiguousarray(rows, np.float64)
-    parts = _gathered_words(rows.reshape(-1))
-    return _in_frame_order(parts, num_frames, mesh).reshape(-1, rows.shape[1])
+    return _in_frame_order(_gathered_row_blocks(rows), num_frames, mesh)
 
 
 def _in_frame_order(parts: list[np.ndarray], num_frames: int, mesh: Mesh) -> np.ndarray:
@@ -249,16 +254,11 @@ def scene_norm(depth, K: np.ndarray, c2w: np.ndarray, mesh: Mesh | None, *, trim
                              "bound the scene")
     m = tail_size(n, trim)
     if 2 * m > n:  # a handful of points: the percentiles of all of them (in any order)
-        lo, hi = trimmed_bounds(np.concatenate(_gathered_points(pts)), trim)
+        lo, hi = trimmed_bounds(np.concatenate(_gathered_row_blocks(pts)), trim)
     else:
         low, high = point_tails(pts, m)
-        lo, hi = bounds_from_tails(_gathered_points(low), _gathered_points(high), n, trim)
+        lo, hi = bounds_from_tails(_gathered_row_blocks(low), _gathered_row_blocks(high), n, trim)
     return box_norm(lo, hi, c2w, margin=margin)
-
-
-def _gathered_points(pts: np.ndarray) -> list[np.ndarray]:
-    """Every process's float64 [M_p, 3] points, bit for bit, in process order."""
-    return [p.reshape(-1, 3) for p in _gathered_words(np.asarray(pts, np.float64).reshape(-1))]
 
 
 def _norm_values(norm: SceneNorm | None) -> np.ndarray:
