@@ -136,6 +136,18 @@ def _materialize(x: jax.Array) -> jax.Array:
                                precision=jax.lax.Precision.HIGHEST)
 
 
+def _gather_rows(table: jax.Array, idx: jax.Array) -> jax.Array:
+    """table [rows, F] rows at idx int32 [...] (all in range): [..., F].
+
+    lax.gather itself, not jnp indexing, which wraps negative indices with a select whose
+    [L * 8 * M] index copy the table gradient's scatter then materialises (~2 % of a step).
+    """
+    dims = jax.lax.GatherDimensionNumbers(offset_dims=(idx.ndim,), collapsed_slice_dims=(0,),
+                                          start_index_map=(0,))
+    return jax.lax.gather(table, idx[..., None], dims, (1, table.shape[1]),
+                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
 def encode_t(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
     """Feature-major hash-grid features float32 [L * F, M] of points x01 float32 [M, 3] in [0, 1].
 
@@ -157,7 +169,7 @@ def encode_t(table: jax.Array, x01: jax.Array, spec: GridSpec) -> jax.Array:
     p0 = jnp.clip(jnp.floor(jax.lax.stop_gradient(pos)), 0.0, res - 1.0)
     frac = pos - p0  # [L, M, 3] in [0, 1]
     idx = _corner_indices(p0.astype(jnp.int32), lay, spec.log2_table)  # [L, 8, M]
-    feats = table.at[idx].get(mode="promise_in_bounds")  # [L, 8, M, F]
+    feats = _gather_rows(table, idx)  # [L, 8, M, F]
     fx, fy, fz = frac[..., 0], frac[..., 1], frac[..., 2]
     wx, wy, wz = (1.0 - fx, fx), (1.0 - fy, fy), (1.0 - fz, fz)
     out = None

@@ -40,33 +40,43 @@ def mlp_apply(layers: Params, x: jax.Array, act: Callable[[jax.Array], jax.Array
 
 def mlp_apply_parts(layers: Params, parts: list[tuple[jax.Array, bool]],
                     act: Callable[[jax.Array], jax.Array]) -> jax.Array:
-    """mlp_apply on the concatenation of input blocks, without building it.
+    """mlp_apply on the concatenation of input blocks, built feature-major.
 
     parts: (array, feature_major) pairs in input order; a feature-major block is [d, M]
-    (hash_encoding.encode_t) and is contracted on its first axis, so no transpose copy of
-    the encoding is made; a point-major block is [M, d]. Returns float32 [M, out].
+    (hash_encoding.encode_t), a point-major block is [M, d] (transposed here: the blocks
+    passed point-major are a few features wide). The blocks are stacked into one [sum d, M]
+    input and the first layer is one matmul contracting its first axis: one [M, hidden]
+    product instead of one per block plus their sums (the reference step -9 %,
+    docs/method.md). Returns float32 [M, out].
     """
     first = layers[0]
-    h, row = None, 0
-    for arr, feature_major in parts:
-        d = arr.shape[0] if feature_major else arr.shape[1]
-        w = first["w"][row:row + d]
-        y = (jax.lax.dot_general(arr, w, (((0,), (0,)), ((), ()))) if feature_major
-             else arr @ w)
-        h = y if h is None else h + y
-        row += d
-    if row != first["w"].shape[0]:
-        raise ValueError(f"MLP input blocks have {row} features, the first layer takes "
+    blocks = [arr if feature_major else arr.T for arr, feature_major in parts]
+    rows = sum(b.shape[0] for b in blocks)
+    if rows != first["w"].shape[0]:
+        raise ValueError(f"MLP input blocks have {rows} features, the first layer takes "
                          f"{first['w'].shape[0]}")
-    h = h + first["b"][None, :]
+    x = blocks[0] if len(blocks) == 1 else jnp.concatenate(blocks, axis=0)
+    h = jax.lax.dot_general(x, first["w"], (((0,), (0,)), ((), ()))) + first["b"][None, :]
     if len(layers) == 1:
         return h
     return mlp_apply(layers[1:], act(h), act)
 
 
 def softplus_beta(beta: float) -> Callable[[jax.Array], jax.Array]:
-    """Softplus(beta x) / beta: a smooth ReLU whose second derivative the eikonal term needs."""
-    return lambda x: jax.nn.softplus(beta * x) / beta
+    """Softplus(beta x) / beta: a smooth ReLU whose second derivative the eikonal term needs.
+
+    Written as max(z, 0) + log(1 + exp(-|z|)), z = beta x: XLA's CPU log1p costs twice its
+    log (the step's softplus fusions 45 -> 31 ms on 196k x 128), and log(1 + e) differs from
+    log1p(e) by at most half an ulp of 1 (6e-8 in z, 6e-10 in x at beta = 100). The two
+    branches are selects, not max and abs, whose derivatives at z = 0 would give a slope of
+    0 there instead of sigmoid(0) = 1/2; elsewhere the derivatives are the sigmoid forms.
+    """
+    def act(x: jax.Array) -> jax.Array:
+        z = beta * x
+        positive = z > 0.0
+        return (jnp.where(positive, z, 0.0)
+                + jnp.log(1.0 + jnp.exp(jnp.where(positive, -z, z)))) / beta
+    return act
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
