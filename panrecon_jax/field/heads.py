@@ -46,8 +46,8 @@ def mlp_apply_parts(layers: Params, parts: list[tuple[jax.Array, bool]],
     (hash_encoding.encode_t), a point-major block is [M, d] (transposed here: the blocks
     passed point-major are a few features wide). The blocks are stacked into one [sum d, M]
     input and the first layer is one matmul contracting its first axis: one [M, hidden]
-    product instead of one per block plus their sums (the reference step -9 %,
-    docs/method.md). Returns float32 [M, out].
+    product instead of one per block plus their sums (README, Benchmarks). Returns float32
+    [M, out].
     """
     first = layers[0]
     blocks = [arr if feature_major else arr.T for arr, feature_major in parts]
@@ -66,10 +66,12 @@ def softplus_beta(beta: float) -> Callable[[jax.Array], jax.Array]:
     """Softplus(beta x) / beta: a smooth ReLU whose second derivative the eikonal term needs.
 
     Written as max(z, 0) + log(1 + exp(-|z|)), z = beta x: XLA's CPU log1p costs twice its
-    log (the step's softplus fusions 45 -> 31 ms on 196k x 128), and log(1 + e) differs from
-    log1p(e) by at most half an ulp of 1 (6e-8 in z, 6e-10 in x at beta = 100). The two
-    branches are selects, not max and abs, whose derivatives at z = 0 would give a slope of
-    0 there instead of sigmoid(0) = 1/2; elsewhere the derivatives are the sigmoid forms.
+    log, and jax.nn.softplus's derivative goes through logaddexp's (on 196k x 128 values:
+    value 33-41 -> 24-31 ms, gradient 43-48 -> 8-10 ms on a 2-core EPYC); log(1 + e)
+    differs from log1p(e) by at most half an ulp of 1 (6e-8 in z, 6e-10 in x at beta = 100).
+    The two branches are selects, not max and abs, whose derivatives at z = 0 would give a
+    slope of 0 there instead of sigmoid(0) = 1/2; elsewhere the derivatives are the sigmoid
+    forms.
     """
     def act(x: jax.Array) -> jax.Array:
         z = beta * x
