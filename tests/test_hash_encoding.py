@@ -101,3 +101,15 @@ def test_wrong_table_shape_is_a_clear_error():
         he.encode(jnp.zeros((10, 2)), jnp.zeros((4, 3)), HASHED)
     with pytest.raises(ValueError, match="base_res <= max_res"):
         he.GridSpec(levels=2, features=2, log2_table=10, base_res=32, max_res=16)
+
+
+def test_row_gather_and_its_scatter_gradient_match_numpy():
+    rng = np.random.default_rng(0)
+    table = jnp.asarray(rng.normal(size=(50, 2)), jnp.float32)
+    idx = jnp.asarray(rng.integers(0, 50, (3, 8, 7)), jnp.int32)  # repeated rows on purpose
+    np.testing.assert_array_equal(he._gather_rows(table, idx), np.asarray(table)[np.asarray(idx)])
+    ct = rng.normal(size=(3, 8, 7, 2)).astype(np.float32)
+    grad = jax.grad(lambda t: jnp.sum(he._gather_rows(t, idx) * ct))(table)
+    want = np.zeros((50, 2), np.float64)
+    np.add.at(want, np.asarray(idx), ct)
+    np.testing.assert_allclose(grad, want, rtol=1e-5, atol=1e-5)

@@ -21,7 +21,8 @@ def test_softplus_beta_matches_softplus_and_its_two_derivatives(beta):
     d2 = jax.vmap(jax.grad(jax.grad(ours)))(x)  # beta s (1 - s), what the eikonal uses
     s = jax.nn.sigmoid(beta * x)
     np.testing.assert_allclose(d2, beta * s * (1 - s), rtol=1e-4, atol=1e-6 * beta)
-    assert np.isfinite(ours(jnp.asarray([-1e30, 1e30], jnp.float32))[0])
+    far = np.asarray(ours(jnp.asarray([-1e30, 1e30, np.nan], jnp.float32)))
+    assert far[0] == 0.0 and np.isclose(far[1], 1e30, rtol=1e-6) and np.isnan(far[2])
 
 
 def test_mlp_apply_parts_equals_mlp_apply_on_the_concatenation():

@@ -68,7 +68,8 @@ def softplus_beta(beta: float) -> Callable[[jax.Array], jax.Array]:
     Written as max(z, 0) + log(1 + exp(-|z|)), z = beta x: XLA's CPU log1p costs twice its
     log, and jax.nn.softplus's derivative goes through logaddexp's (on 196k x 128 values:
     value 33-41 -> 24-31 ms, gradient 43-48 -> 8-10 ms on a 2-core EPYC); log(1 + e)
-    differs from log1p(e) by at most half an ulp of 1 (6e-8 in z, 6e-10 in x at beta = 100).
+    differs from log1p(e) by at most half an ulp of 1 (absolute: 6e-8 in z, 6e-10 in x at
+    beta = 100).
     The two branches are selects, not max and abs, whose derivatives at z = 0 would give a
     slope of 0 there instead of sigmoid(0) = 1/2; elsewhere the derivatives are the sigmoid
     forms.
