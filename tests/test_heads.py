@@ -38,7 +38,8 @@ def test_mlp_apply_parts_equals_mlp_apply_on_the_concatenation():
                                 jax.nn.relu)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     one = heads.mlp_apply_parts(layers[:1], [(full.T, True)], jax.nn.relu)
-    np.testing.assert_allclose(one, full @ layers[0]["w"] + layers[0]["b"][None, :], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(one, full @ layers[0]["w"] + layers[0]["b"][None, :],
+                               rtol=1e-5, atol=1e-5)
 
 
 def test_mlp_apply_parts_refuses_blocks_that_do_not_fill_the_first_layer():

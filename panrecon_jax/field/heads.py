@@ -65,14 +65,13 @@ def mlp_apply_parts(layers: Params, parts: list[tuple[jax.Array, bool]],
 def softplus_beta(beta: float) -> Callable[[jax.Array], jax.Array]:
     """Softplus(beta x) / beta: a smooth ReLU whose second derivative the eikonal term needs.
 
-    Written as max(z, 0) + log(1 + exp(-|z|)), z = beta x: XLA's CPU log1p costs twice its
-    log, and jax.nn.softplus's derivative goes through logaddexp's (on 196k x 128 values:
-    value 33-41 -> 24-31 ms, gradient 43-48 -> 8-10 ms on a 2-core EPYC); log(1 + e)
-    differs from log1p(e) by at most half an ulp of 1 (absolute: 6e-8 in z, 6e-10 in x at
-    beta = 100).
-    The two branches are selects, not max and abs, whose derivatives at z = 0 would give a
-    slope of 0 there instead of sigmoid(0) = 1/2; elsewhere the derivatives are the sigmoid
-    forms.
+    Written as max(z, 0) + log(1 + exp(-|z|)), z = beta x: XLA's CPU log1p costs 1.6x its
+    log, and jax.nn.softplus's derivative goes through logaddexp's (on 196k x 128 values
+    on a 2-core EPYC, three runs: value 33-41 against 24-47 ms, no clear gain; gradient
+    43-48 -> 8-10 ms). log(1 + e) differs from log1p(e) by at most half an ulp of 1
+    (absolute: 6e-8 in z, 6e-10 in x at beta = 100). The two branches are selects, not max
+    and abs, whose derivatives at z = 0 would give a slope of 0 there instead of
+    sigmoid(0) = 1/2; elsewhere the derivatives are the sigmoid forms.
     """
     def act(x: jax.Array) -> jax.Array:
         z = beta * x
